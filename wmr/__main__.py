@@ -1,0 +1,3 @@
+from wmr.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,227 @@
+"""The ``wmr`` command line: offline experiments and campaigns (later: the live stack).
+
+Errors in what the user typed or in a file exit with status 2 and one line that names the
+problem; Ctrl-C exits with 130 after keeping whatever had finished.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from wmr.errors import ConfigError
+
+EPILOG_EXPERIMENT = """\
+examples:
+  wmr experiment --trajectory circle --controller dob --disturbance realistic --load-kg 5 --out runs/c1
+  wmr experiment --trajectory eight --controller dob --param delta=0.005 --control-hz 30 --out runs/e30
+  wmr experiment --trajectory waypoints --traj-param file=path.csv --out runs/w
+  wmr experiment --trajectory square --traj-param side=1.5 --traj-param speed=0.15 --out runs/sq
+
+writes config.json, metrics.json, timeseries.csv and report.png into --out.
+"""
+
+
+def _key_values(items: Sequence[str] | None, flag: str) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in items or ():
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"{flag} expects KEY=VALUE, got {item!r}")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
+def add_experiment_args(p: argparse.ArgumentParser) -> None:
+    """The flags that define one run (shared by offline and, later, live experiments)."""
+    from wmr.controllers import CONTROLLERS
+    from wmr.disturbances import BUILTIN_PROFILES
+    from wmr.trajectories import TRAJECTORIES
+
+    p.add_argument("--trajectory", default="circle", help=f"one of {', '.join(TRAJECTORIES)} (default circle)")
+    p.add_argument(
+        "--traj-param", action="append", metavar="KEY=VALUE", help="trajectory parameter, repeatable (e.g. radius=1.5)"
+    )
+    p.add_argument("--controller", default="dob", help=f"one of {', '.join(CONTROLLERS)} (default dob)")
+    p.add_argument(
+        "--param", action="append", metavar="KEY=VALUE", help="controller parameter, repeatable (e.g. lambda1=3, delta=0.005)"
+    )
+    p.add_argument(
+        "--disturbance",
+        default="none",
+        help=f"one of {', '.join(BUILTIN_PROFILES)}, or a .toml/.json profile file (default none)",
+    )
+    p.add_argument("--load-kg", type=float, default=0.0, help="payload on the platform from the start, kg (default 0)")
+    p.add_argument("--duration", type=float, default=120.0, help="simulated time, s (default 120)")
+    p.add_argument("--control-hz", type=float, default=100.0, help="outer-loop rate, Hz (default 100)")
+    p.add_argument("--physics-hz", type=float, default=1000.0, help="plant integration rate, Hz (default 1000)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the pose noise (default 0)")
+    p.add_argument("--settle", type=float, default=60.0, help="steady-state metrics from this time on, s (default 60)")
+    p.add_argument("--pose-noise-m", type=float, default=0.0, help="std of measured position noise, m (default 0)")
+    p.add_argument("--pose-noise-rad", type=float, default=0.0, help="std of measured heading noise, rad (default 0)")
+    p.add_argument("--pose-latency", type=float, default=0.0, help="pose capture-to-command latency, s (default 0)")
+
+
+def config_from_args(a: argparse.Namespace) -> Any:
+    from wmr.sim import ExperimentConfig
+
+    return ExperimentConfig(
+        trajectory=a.trajectory,
+        trajectory_params=_key_values(a.traj_param, "--traj-param"),
+        controller=a.controller,
+        controller_params=_key_values(a.param, "--param"),
+        disturbance=a.disturbance,
+        load_kg=a.load_kg,
+        duration=a.duration,
+        control_hz=a.control_hz,
+        physics_hz=a.physics_hz,
+        seed=a.seed,
+        settle_s=a.settle,
+        pose_noise_m=a.pose_noise_m,
+        pose_noise_rad=a.pose_noise_rad,
+        pose_latency_s=a.pose_latency,
+    )
+
+
+def cmd_experiment(a: argparse.Namespace) -> int:
+    from wmr.experiment import json_ready, run_experiment
+    from wmr.sim import resolve
+
+    rs = resolve(config_from_args(a))
+    bar = None
+    if not a.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(total=100, unit="%", file=sys.stderr, desc="simulating", leave=False)
+
+    def progress(frac: float) -> None:
+        if bar is not None:
+            bar.n = round(100 * frac)
+            bar.refresh()
+
+    try:
+        metrics = run_experiment(rs, Path(a.out), force=a.force, report=not a.no_report, progress=progress)
+    finally:
+        if bar is not None:
+            bar.close()
+    if a.json:
+        print(json.dumps(json_ready(metrics), indent=2))
+    else:
+        print(format_metrics(metrics))
+        print(f"wrote {a.out}/: config.json metrics.json timeseries.csv" + ("" if a.no_report else " report.png"))
+    return 0 if metrics["finite"] else 1
+
+
+def format_metrics(m: dict[str, Any]) -> str:
+    def mm(k: str) -> str:
+        v = m.get(k)
+        return "n/a" if v is None or v != v else f"{v * 1000:.3f} mm"
+
+    return "\n".join(
+        [
+            f"steady RMS |e|   {mm('steady_rms_error_m')}   (max {mm('steady_max_error_m')})",
+            f"whole-run RMS    {mm('rms_error_m')}   (max {mm('max_error_m')})",
+            f"max cmd step     {m['max_cmd_step_rad_s']:.3f} rad/s after settling",
+            f"max wheel speed  {m['max_wheel_speed_rad_s']:.2f} rad/s (limit {m['wheel_speed_limit_rad_s']:g})",
+            f"saturated        {100 * m['saturation_fraction']:.1f} % of steps",
+            f"observer RMS err {m['observer_rms_error']:.3g} m/s",
+            f"speed            {m['real_time_factor']:.0f}x real time ({m['wall_time_s']:.2f} s wall)",
+            f"finite           {'yes' if m['finite'] else 'NO - the run diverged'}",
+        ]
+    )
+
+
+def cmd_campaign_run(a: argparse.Namespace) -> int:
+    from wmr.campaign import load_campaign, run_campaign
+
+    campaign = load_campaign(Path(a.file))
+    out = Path(a.out)
+    print(f"{len(campaign.runs)} runs from {a.file} -> {out}/", file=sys.stderr)
+    rows = run_campaign(campaign, out, force=a.force, progress=not a.quiet, report=not a.no_report)
+    print(f"wrote {out}/summary.md and {out}/summary.json ({len(rows)} runs)")
+    return 0 if all(r.get("finite") for r in rows) else 1
+
+
+def cmd_list(a: argparse.Namespace) -> int:
+    from wmr.controllers import CONTROLLERS
+    from wmr.disturbances import BUILTIN_PROFILES
+    from wmr.trajectories import TRAJECTORIES
+
+    print("controllers:")
+    for name, (_, _, _, text) in CONTROLLERS.items():
+        print(f"  {name:14s} {text}")
+    print("trajectories:")
+    for name, cls in TRAJECTORIES.items():
+        doc = (cls.__doc__ or "").strip().splitlines()
+        print(f"  {name:14s} {doc[0] if doc else ''}")
+    print("disturbances:")
+    for name, prof in BUILTIN_PROFILES.items():
+        print(f"  {name:14s} {prof.description}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from wmr import __version__
+
+    parser = argparse.ArgumentParser(
+        prog="wmr", description="Trajectory tracking for a differential-drive robot with a disturbance observer."
+    )
+    parser.add_argument("--version", action="version", version=f"wmr {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    p = sub.add_parser(
+        "experiment",
+        help="run one offline (faster than real time) experiment",
+        description="Simulate one closed-loop run and write its results to a folder.",
+        epilog=EPILOG_EXPERIMENT,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_experiment_args(p)
+    p.add_argument("--out", required=True, help="output folder (must be new or empty unless --force)")
+    p.add_argument("--force", action="store_true", help="replace an existing output folder")
+    p.add_argument("--no-report", action="store_true", help="skip report.png")
+    p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_experiment)
+
+    c = sub.add_parser("campaign", help="run a matrix of experiments from a TOML file")
+    csub = c.add_subparsers(dest="campaign_command", metavar="ACTION", required=True)
+    cr = csub.add_parser(
+        "run",
+        help="run every experiment of a campaign file",
+        description="Run a campaign file (see experiments/paper.toml) into one folder per run plus summary.md/json.",
+    )
+    cr.add_argument("file", help="campaign TOML file, e.g. experiments/paper.toml")
+    cr.add_argument("--out", required=True, help="campaign output folder")
+    cr.add_argument("--force", action="store_true", help="replace an existing output folder")
+    cr.add_argument("--no-report", action="store_true", help="skip report.png for each run")
+    cr.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    cr.set_defaults(func=cmd_campaign_run)
+
+    ls = sub.add_parser("list", help="list controllers, trajectories and disturbance profiles")
+    ls.set_defaults(func=cmd_list)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except ConfigError as exc:
+        print(f"wmr: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("\nwmr: interrupted; finished results were kept, the unfinished run was discarded", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

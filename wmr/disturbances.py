@@ -1,0 +1,275 @@
+"""Disturbance profiles as data: load torques, wheel slips and payload changes over time.
+
+A profile is a :class:`DisturbanceProfile` of :class:`Signal` values, so users write their own in
+a TOML or JSON file (see ``experiments/disturbances/`` and ``docs/model.md``) instead of code.
+
+Slip model: the longitudinal slip rate of each wheel is a time-varying fraction of its rim speed,
+gamma_dot_i = slip_ratio_i(t) * r * phi_dot_i (m/s), the paper's form; the lateral slip rate of M
+is eta_dot(t) (m/s). Load torques tau_d(t) act on the wheel shafts (N m) as in eq (2).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from wmr.errors import ConfigError, require_finite
+
+
+@dataclass(frozen=True)
+class Sine:
+    """amplitude * sin(omega * t + phase)."""
+
+    amplitude: float
+    omega: float  #: rad/s
+    phase: float = 0.0  #: rad
+
+
+@dataclass(frozen=True)
+class Step:
+    """Adds ``value`` from time ``t`` on (its time derivative is taken as zero)."""
+
+    t: float  #: s
+    value: float
+
+
+@dataclass(frozen=True)
+class Signal:
+    """offset + sum of sines + sum of steps, with an analytic time derivative."""
+
+    offset: float = 0.0
+    sines: tuple[Sine, ...] = ()
+    steps: tuple[Step, ...] = ()
+
+    def value(self, t: float) -> float:
+        v = self.offset
+        for s in self.sines:
+            v += s.amplitude * math.sin(s.omega * t + s.phase)
+        for st in self.steps:
+            if t >= st.t:
+                v += st.value
+        return v
+
+    def rate(self, t: float) -> float:
+        """Time derivative of :meth:`value` (steps contribute nothing), per second."""
+        v = 0.0
+        for s in self.sines:
+            v += s.amplitude * s.omega * math.cos(s.omega * t + s.phase)
+        return v
+
+    def values(self, ts: np.ndarray) -> np.ndarray:
+        """:meth:`value` at every time in ``ts`` (vectorised)."""
+        v = np.full(ts.shape, self.offset, dtype=float)
+        for s in self.sines:
+            v += s.amplitude * np.sin(s.omega * ts + s.phase)
+        for st in self.steps:
+            v += np.where(ts >= st.t, st.value, 0.0)
+        return v
+
+    def rates(self, ts: np.ndarray) -> np.ndarray:
+        """:meth:`rate` at every time in ``ts`` (vectorised)."""
+        v = np.zeros(ts.shape, dtype=float)
+        for s in self.sines:
+            v += s.amplitude * s.omega * np.cos(s.omega * ts + s.phase)
+        return v
+
+    @property
+    def is_zero(self) -> bool:
+        return self.offset == 0.0 and not self.sines and not self.steps
+
+
+@dataclass(frozen=True)
+class PayloadChange:
+    """From time ``t`` on the payload carried is the initial one plus ``add_kg``."""
+
+    t: float  #: s
+    add_kg: float
+
+
+ZERO = Signal()
+
+
+class DisturbanceGrid(NamedTuple):
+    """A profile sampled on the physics time grid (lists, one entry per physics step)."""
+
+    k_r: list[float]  #: slip ratio, right
+    k_l: list[float]
+    kd_r: list[float]  #: its time derivative, 1/s
+    kd_l: list[float]
+    eta: list[float]  #: lateral slip rate, m/s
+    eta_d: list[float]  #: its time derivative, m/s^2
+    td_r: list[float]  #: load torque, N m
+    td_l: list[float]
+
+
+@dataclass(frozen=True)
+class DisturbanceProfile:
+    """Everything that disturbs the robot, as functions of time."""
+
+    name: str = "none"
+    tau_d_right: Signal = ZERO  #: load torque on the right wheel shaft, N m
+    tau_d_left: Signal = ZERO  #: load torque on the left wheel shaft, N m
+    slip_ratio_right: Signal = ZERO  #: gamma_dot_R / (r phi_dot_R), dimensionless
+    slip_ratio_left: Signal = ZERO  #: gamma_dot_L / (r phi_dot_L), dimensionless
+    lateral_slip: Signal = ZERO  #: eta_dot, lateral slip rate of M, m/s
+    payload_changes: tuple[PayloadChange, ...] = field(default=())
+    description: str = ""
+
+    def payload_add_at(self, t: float) -> float:
+        """Payload mass added to the initial one at time ``t``, kg."""
+        add = 0.0
+        for ch in sorted(self.payload_changes, key=lambda c: c.t):
+            if t >= ch.t:
+                add = ch.add_kg
+        return add
+
+    def grid(self, t0: float, dt: float, n: int) -> DisturbanceGrid:
+        """The profile sampled at t0 + i dt, i = 0 .. n-1, as plain lists for fast stepping."""
+        ts = t0 + dt * np.arange(n)
+        return DisturbanceGrid(
+            self.slip_ratio_right.values(ts).tolist(),
+            self.slip_ratio_left.values(ts).tolist(),
+            self.slip_ratio_right.rates(ts).tolist(),
+            self.slip_ratio_left.rates(ts).tolist(),
+            self.lateral_slip.values(ts).tolist(),
+            self.lateral_slip.rates(ts).tolist(),
+            self.tau_d_right.values(ts).tolist(),
+            self.tau_d_left.values(ts).tolist(),
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        from wmr.params import to_dict
+
+        d: dict[str, Any] = to_dict(self)
+        return d
+
+
+def _paper_like(name: str, lateral_amplitude: float, description: str) -> DisturbanceProfile:
+    return DisturbanceProfile(
+        name=name,
+        tau_d_right=Signal(1.0, (Sine(1.0, 0.2),)),
+        tau_d_left=Signal(1.0, (Sine(1.0, 0.2, math.pi / 2),)),
+        slip_ratio_right=Signal(0.0, (Sine(0.2, 1.0),)),
+        slip_ratio_left=Signal(0.0, (Sine(0.2, 1.0, math.pi / 2),)),
+        lateral_slip=Signal(0.0, (Sine(lateral_amplitude, 1.0),)),
+        description=description,
+    )
+
+
+NONE = DisturbanceProfile(name="none", description="no disturbance, no slip")
+PAPER = _paper_like(
+    "paper",
+    0.2,
+    "section 5 as printed: tau_d = [1 + sin 0.2t, 1 + cos 0.2t] N m, "
+    "gamma_dot = [0.2 r phi_dot_R sin t, 0.2 r phi_dot_L cos t] (the printed phi_R in the "
+    "left entry read as the left wheel's speed), eta_dot = 0.2 sin t m/s",
+)
+REALISTIC = _paper_like(
+    "realistic",
+    0.02,
+    "the paper's tau_d and gamma_dot with the lateral slip at one tenth: eta_dot = 0.02 sin t m/s",
+)
+LOAD_STEP = DisturbanceProfile(
+    **{
+        **{f.name: getattr(REALISTIC, f.name) for f in fields(REALISTIC)},
+        "name": "load-step",
+        "payload_changes": (PayloadChange(40.0, 5.0),),
+        "description": "realistic, plus 5 kg more payload from t = 40 s",
+    }
+)
+
+BUILTIN_PROFILES: dict[str, DisturbanceProfile] = {
+    p.name: p for p in (NONE, PAPER, REALISTIC, LOAD_STEP)
+}
+
+
+def _signal_from(name: str, data: Any) -> Signal:
+    if isinstance(data, (int, float)):
+        return Signal(require_finite(name, data))
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{name} must be a number or a table with offset/sines/steps")
+    unknown = set(data) - {"offset", "sines", "steps"}
+    if unknown:
+        raise ConfigError(f"{name}: unknown keys {sorted(unknown)} (use offset, sines, steps)")
+    sines = []
+    for i, s in enumerate(data.get("sines", ())):
+        try:
+            sines.append(
+                Sine(
+                    require_finite(f"{name}.sines[{i}].amplitude", s["amplitude"]),
+                    require_finite(f"{name}.sines[{i}].omega", s["omega"]),
+                    require_finite(f"{name}.sines[{i}].phase", s.get("phase", 0.0)),
+                )
+            )
+        except (KeyError, TypeError, AttributeError):
+            raise ConfigError(f"{name}.sines[{i}] needs amplitude and omega") from None
+    steps = []
+    for i, s in enumerate(data.get("steps", ())):
+        try:
+            steps.append(
+                Step(
+                    require_finite(f"{name}.steps[{i}].t", s["t"]),
+                    require_finite(f"{name}.steps[{i}].value", s["value"]),
+                )
+            )
+        except (KeyError, TypeError, AttributeError):
+            raise ConfigError(f"{name}.steps[{i}] needs t and value") from None
+    return Signal(require_finite(f"{name}.offset", data.get("offset", 0.0)), tuple(sines), tuple(steps))
+
+
+_SIGNAL_FIELDS = ("tau_d_right", "tau_d_left", "slip_ratio_right", "slip_ratio_left", "lateral_slip")
+
+
+def profile_from_dict(data: Mapping[str, Any], source: str = "profile") -> DisturbanceProfile:
+    """Build a profile from plain data (the shape ``DisturbanceProfile.to_dict`` produces)."""
+    allowed = set(_SIGNAL_FIELDS) | {"name", "payload_changes", "description"}
+    unknown = set(data) - allowed
+    if unknown:
+        raise ConfigError(f"{source}: unknown keys {sorted(unknown)}; allowed: {sorted(allowed)}")
+    kwargs: dict[str, Any] = {
+        "name": str(data.get("name", Path(source).stem)),
+        "description": str(data.get("description", "")),
+    }
+    for key in _SIGNAL_FIELDS:
+        if key in data:
+            kwargs[key] = _signal_from(f"{source}: {key}", data[key])
+    changes = []
+    for i, ch in enumerate(data.get("payload_changes", ())):
+        try:
+            t = require_finite(f"{source}: payload_changes[{i}].t", ch["t"])
+            add = require_finite(f"{source}: payload_changes[{i}].add_kg", ch["add_kg"])
+        except (KeyError, TypeError):
+            raise ConfigError(f"{source}: payload_changes[{i}] needs t and add_kg") from None
+        changes.append(PayloadChange(t, add))
+    kwargs["payload_changes"] = tuple(changes)
+    return DisturbanceProfile(**kwargs)
+
+
+def load_profile(spec: str) -> DisturbanceProfile:
+    """A built-in profile by name, or one read from a ``.toml`` / ``.json`` file."""
+    if spec in BUILTIN_PROFILES:
+        return BUILTIN_PROFILES[spec]
+    path = Path(spec)
+    if path.suffix not in (".toml", ".json"):
+        raise ConfigError(
+            f"unknown disturbance {spec!r}: use one of {sorted(BUILTIN_PROFILES)} "
+            "or a .toml/.json profile file"
+        )
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"disturbance file {spec}: {exc.strerror}") from None
+    try:
+        data = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"disturbance file {spec}: {exc}") from None
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"disturbance file {spec}: expected a table at the top level")
+    return profile_from_dict(data, source=spec)

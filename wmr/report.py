@@ -1,0 +1,227 @@
+"""The paper's figure set for one run, as a single PNG (``report.png``).
+
+A 2x2 grid: XY path, tracking errors, wheel speeds, disturbance estimate vs truth. Rendering
+uses :class:`matplotlib.figure.Figure` with the Agg canvas directly, never :mod:`matplotlib.pyplot`,
+so it is thread-safe, needs no display and leaves no figures behind. Long runs are decimated
+to a min/max envelope per bucket so chatter stays visible while drawing stays fast.
+"""
+
+from __future__ import annotations
+
+import math
+import pathlib
+from typing import Any
+
+import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from wmr.sim import COLUMNS, RunResult
+
+#: At most about this many points per plotted line.
+MAX_POINTS = 4000
+#: Use a symmetric-log error axis when the transient peak exceeds the steady peak by this factor.
+SYMLOG_RATIO = 100.0
+#: Never let the symlog axis span more than this many decades below the peak.
+_SYMLOG_DECADES = 4.0
+
+_FIGSIZE = (12.0, 9.0)
+_DPI = 110
+_LEGEND_PAD = 20.0  #: points between an axes and its title, room for one legend row
+_C_RIGHT = "tab:blue"
+_C_LEFT = "tab:orange"
+_C_NORM = "black"
+_C_REF = "tab:gray"
+_C_TRUE = "tab:green"
+
+
+def _finite(a: np.ndarray) -> np.ndarray:
+    """``a`` as float with +-inf replaced by NaN (matplotlib then leaves a gap)."""
+    a = np.asarray(a, dtype=float)
+    return np.where(np.isfinite(a), a, np.nan)
+
+
+def decimate(t: np.ndarray, y: np.ndarray, max_points: int = MAX_POINTS) -> tuple[np.ndarray, np.ndarray]:
+    """At most ~``max_points`` points of ``(t, y)`` keeping each bucket's min and max, in time order.
+
+    NaN is ignored inside a bucket; a bucket that is all NaN yields NaN (a gap in the line).
+    """
+    n = y.size
+    if n <= max_points:
+        return t, y
+    buckets = max(1, max_points // 2)
+    size = math.ceil(n / buckets)
+    buckets = math.ceil(n / size)
+    pad = buckets * size - n
+    yy = np.concatenate([y, np.full(pad, np.nan)]).reshape(buckets, size)
+    nan = np.isnan(yy)
+    i_min = np.argmin(np.where(nan, np.inf, yy), axis=1)
+    i_max = np.argmax(np.where(nan, -np.inf, yy), axis=1)
+    empty = nan.all(axis=1)
+    first = np.minimum(i_min, i_max)
+    second = np.maximum(i_min, i_max)
+    base = np.arange(buckets) * size
+    idx = np.stack([base + first, base + second], axis=1).ravel()
+    idx = np.minimum(idx, n - 1)  # padding can only be chosen in an all-NaN bucket
+    ty = t[idx]
+    yv = y[idx].copy()
+    yv[np.repeat(empty, 2)] = np.nan
+    return ty, yv
+
+
+def _stride(n: int, max_points: int = MAX_POINTS) -> slice:
+    return slice(None, None, max(1, math.ceil(n / max_points)))
+
+
+def _num(metrics: dict[str, Any], key: str) -> float:
+    """``metrics[key]`` as a float; NaN if missing, None or not a number."""
+    v = metrics.get(key)
+    try:
+        return float(v) if v is not None else math.nan
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def _mm(v: float) -> str:
+    return "n/a" if not math.isfinite(v) else f"{v * 1000.0:.3g} mm"
+
+
+def _legend_above(ax: Axes) -> None:
+    """One row of legend entries between the axes and its title (padded by ``_LEGEND_PAD``)."""
+    n = len(ax.get_legend_handles_labels()[1])
+    ax.legend(
+        loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=max(1, n), fontsize="small",
+        frameon=False, handlelength=1.6, columnspacing=1.0, borderaxespad=0.2,
+    )  # fmt: skip
+
+
+def _plot_xy(ax: Axes, c: dict[str, np.ndarray]) -> None:
+    xd, yd = c["x_d"], c["y_d"]
+    xt, yt = c["x_true"], c["y_true"]
+    s = _stride(xd.size)
+    ax.plot(xd[s], yd[s], "--", color=_C_REF, lw=1.5, label="reference $r_D$")
+    ax.plot(xt[s], yt[s], "-", color=_C_TRUE, lw=1.2, label="robot (true) $r_M$")
+    if xd.size:
+        ax.plot(xd[:1], yd[:1], "o", color=_C_REF, ms=7, label="reference start")
+        ax.plot(xt[:1], yt[:1], "s", color=_C_TRUE, ms=7, label="robot start")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title("XY path", pad=_LEGEND_PAD)
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize="small")
+
+
+def _plot_errors(ax: Axes, c: dict[str, np.ndarray], metrics: dict[str, Any], settle_s: float) -> None:
+    t = c["t"]
+    e1, e2, en = (1000.0 * c[k] for k in ("e1", "e2", "e_norm"))
+    ax.plot(*decimate(t, e1), color=_C_RIGHT, lw=0.9, label="$e_1$")
+    ax.plot(*decimate(t, e2), color=_C_LEFT, lw=0.9, label="$e_2$")
+    ax.plot(*decimate(t, en), color=_C_NORM, lw=1.2, label="$|e|$ (true)")
+    ax.axvline(settle_s, color="k", ls=":", lw=1.2, label=f"settle, t = {settle_s:g} s")
+
+    steady_rms = _num(metrics, "steady_rms_error_m")
+    steady_max = _num(metrics, "steady_max_error_m")
+    peak_m = _num(metrics, "max_error_m")
+    vals = np.abs(np.concatenate([e1, e2, en]))
+    vals = vals[np.isfinite(vals)]
+    peak_mm = float(vals.max()) if vals.size else math.nan
+    if not math.isfinite(peak_m):
+        peak_m = peak_mm / 1000.0
+    ax.set_yscale("linear")
+    if math.isfinite(steady_max) and math.isfinite(peak_mm) and peak_mm > 0:
+        steady_mm = abs(steady_max) * 1000.0
+        # Linear band covers the steady peak but reaches at most _SYMLOG_DECADES below the
+        # transient peak, so float-noise steady errors (~1e-12 mm) do not stretch the axis.
+        floor = peak_mm * 10.0 ** (-_SYMLOG_DECADES)
+        if steady_mm * SYMLOG_RATIO < peak_m * 1000.0:
+            lin = max(steady_mm, floor)
+            ax.set_yscale("symlog", linthresh=lin, linscale=0.5)
+            lo = np.concatenate([e1, e2])
+            lo = lo[np.isfinite(lo)]
+            low = float(lo.min()) if lo.size else 0.0
+            # Tight limits: symlog autoscaling pads a whole decade on an unused negative side.
+            ax.set_ylim(min(-lin, 1.5 * low), 1.5 * peak_mm)
+    symlog = ax.get_yscale() == "symlog"
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("error (mm, symlog scale)" if symlog else "error (mm)")
+    ax.set_title(
+        f"Tracking errors | steady: RMS {_mm(steady_rms)}, max {_mm(steady_max)}",
+        pad=_LEGEND_PAD,
+    )
+    ax.grid(True, alpha=0.3)
+    _legend_above(ax)
+
+
+def _plot_wheels(ax: Axes, c: dict[str, np.ndarray], metrics: dict[str, Any]) -> None:
+    t = c["t"]
+    ax.plot(*decimate(t, c["omega_r"]), color=_C_RIGHT, lw=1.4, label=r"$\omega_r$ actual")
+    ax.plot(*decimate(t, c["omega_l"]), color=_C_LEFT, lw=1.4, label=r"$\omega_l$ actual")
+    ax.plot(*decimate(t, c["omega_r_cmd"]), color="navy", lw=0.6, label=r"$\omega_r$ cmd")
+    ax.plot(*decimate(t, c["omega_l_cmd"]), color="saddlebrown", lw=0.6, label=r"$\omega_l$ cmd")
+    limit = _num(metrics, "wheel_speed_limit_rad_s")
+    if math.isfinite(limit) and limit > 0:
+        ax.axhline(limit, color="red", ls="--", lw=1.0, label=f"limit ±{limit:g} rad/s")
+        ax.axhline(-limit, color="red", ls="--", lw=1.0)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("wheel speed (rad/s)")
+    ax.set_title("Wheel speeds", pad=_LEGEND_PAD)
+    ax.grid(True, alpha=0.3)
+    _legend_above(ax)
+
+
+def _all_zero(*arrays: np.ndarray) -> bool:
+    vals = np.concatenate(arrays)
+    vals = vals[np.isfinite(vals)]
+    return not vals.size or not np.any(vals != 0.0)
+
+
+def _plot_disturbance(ax: Axes, c: dict[str, np.ndarray]) -> None:
+    t = c["t"]
+    no_obs = _all_zero(c["dhat1"], c["dhat2"])
+    no_slip = _all_zero(c["d1"], c["d2"])
+    if not no_obs:
+        ax.plot(*decimate(t, c["dhat1"]), color=_C_RIGHT, lw=1.2, label=r"$\hat d_1$")
+        ax.plot(*decimate(t, c["dhat2"]), color=_C_LEFT, lw=1.2, label=r"$\hat d_2$")
+    ax.plot(*decimate(t, c["d1"]), color=_C_RIGHT, ls="--", lw=1.2, label="$d_1$ (true slip)")
+    ax.plot(*decimate(t, c["d2"]), color=_C_LEFT, ls="--", lw=1.2, label="$d_2$ (true slip)")
+    title = "Disturbance estimate vs truth"
+    notes = []
+    if no_obs:
+        notes.append(r"no observer: $\hat d$ = 0")
+    if no_slip:
+        notes.append("no slip: d = 0")
+    if notes:
+        title += " (" + "; ".join(notes) + ")"
+    ax.set_title(title, pad=_LEGEND_PAD)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("disturbance (m/s)")
+    ax.grid(True, alpha=0.3)
+    _legend_above(ax)
+
+
+def write_report(run: RunResult, metrics: dict[str, Any], path: pathlib.Path, title: str, settle_s: float) -> None:
+    """Save the 2x2 figure set of ``run`` to ``path`` (PNG).
+
+    An empty run still yields a PNG saying "no data"; non-finite values are left out of the
+    lines, and a red note is added when ``metrics["finite"]`` (or ``run.finite``) is False.
+    """
+    path = pathlib.Path(path)
+    fig = Figure(figsize=_FIGSIZE, dpi=_DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    fig.suptitle(title, fontsize="x-large")
+    data = np.asarray(run.data, dtype=float)
+    if data.ndim != 2 or data.shape[0] == 0 or data.shape[1] < len(COLUMNS):
+        fig.text(0.5, 0.5, "no data", ha="center", va="center", fontsize=28, color="0.4")
+    else:
+        c = {name: _finite(data[:, i]) for i, name in enumerate(COLUMNS)}
+        axs = fig.subplots(2, 2)
+        _plot_xy(axs[0, 0], c)
+        _plot_errors(axs[0, 1], c, metrics, settle_s)
+        _plot_wheels(axs[1, 0], c, metrics)
+        _plot_disturbance(axs[1, 1], c)
+    if metrics.get("finite") is False or run.finite is False:
+        fig.supxlabel("run diverged (non-finite values)", color="red", fontsize="large", fontweight="bold")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=_DPI, format="png")

@@ -1,0 +1,271 @@
+"""Closed-loop simulation, faster than real time: plant at ``physics_hz``, controller at ``control_hz``.
+
+:func:`simulate` is pure (no files, no clock other than for ``wall_time_s``): it takes an
+:class:`ExperimentConfig` and returns a :class:`RunResult` of per-control-step columns. The
+live simulator service steps the same :func:`wmr.model.advance` in real time.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from wmr.controllers import Controller, make_controller
+from wmr.disturbances import DisturbanceProfile, load_profile
+from wmr.errors import ConfigError, require_non_negative, require_positive
+from wmr.model import (
+    advance,
+    body_velocity,
+    h_matrix,
+    initial_state,
+    plant_consts,
+    slip_at,
+    slip_disturbance,
+    tracking_error,
+)
+from wmr.params import InnerLoopParams, MotorParams, Payload, PlantParams, RobotParams, to_dict
+from wmr.trajectories import Trajectory, make_trajectory
+from wmr.types import Pose
+
+#: Columns of :attr:`RunResult.columns`, in order: one row per control step, SI units.
+COLUMNS = (
+    "t",  # s, time of the control step (pose capture time)
+    "x", "y", "theta",  # pose as measured (what the controller saw), m, m, rad
+    "x_d", "y_d", "xd_dot", "yd_dot",  # reference D and its velocity
+    "e1", "e2", "e1_used",  # error the controller computed, and the e1 that entered h, m
+    "omega_r_cmd", "omega_l_cmd",  # wheel-speed set-points sent, rad/s
+    "omega_r", "omega_l",  # actual wheel speeds at the step, rad/s
+    "dhat1", "dhat2",  # disturbance estimate that entered the command, m/s
+    "d1", "d2",  # true slip disturbance d of eq (8) at the true error, m/s
+    "dl1", "dl2",  # true lumped disturbance the observer estimates: e_dot - T r_D_dot - h(e) v_cmd
+    "x_true", "y_true", "theta_true",  # true pose
+    "e_norm",  # true |e| = |r_D - r_M|, m
+    "u_r", "u_l",  # motor voltages being applied, V
+    "saturated",  # 1 if the command was clamped or a motor was at its voltage limit
+    "payload_kg",  # payload carried
+)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """Everything that defines one run. ``resolved()`` turns names into parameters."""
+
+    trajectory: str = "circle"
+    trajectory_params: dict[str, Any] = field(default_factory=dict)
+    controller: str = "dob"
+    controller_params: dict[str, Any] = field(default_factory=dict)
+    disturbance: str = "none"  #: built-in profile name or a .toml/.json file
+    load_kg: float = 0.0
+    duration: float = 120.0  #: s
+    control_hz: float = 100.0
+    physics_hz: float = 1000.0
+    seed: int = 0
+    settle_s: float = 60.0  #: steady-state metrics use t >= settle_s
+    pose_noise_m: float = 0.0  #: std of position noise added to the measured pose, m
+    pose_noise_rad: float = 0.0  #: std of heading noise, rad
+    pose_latency_s: float = 0.0  #: capture-to-command latency (rounded to physics steps), s
+    #: Start pose relative to D at t = 0, in D's frame (D's heading is that of its velocity):
+    #: (m ahead of D, m to D's left, rad added to D's heading). Default: 0.1 m behind and right.
+    initial_offset: tuple[float, float, float] = (-0.1, -0.1, 0.0)
+    robot: RobotParams = field(default_factory=RobotParams)
+    motor: MotorParams = field(default_factory=MotorParams)
+    inner_loop: InnerLoopParams = field(default_factory=InnerLoopParams)
+
+    def __post_init__(self) -> None:
+        require_positive("duration", self.duration)
+        require_positive("control_hz", self.control_hz)
+        require_positive("physics_hz", self.physics_hz)
+        require_non_negative("load_kg", self.load_kg)
+        require_non_negative("settle_s", self.settle_s)
+        require_non_negative("pose_noise_m", self.pose_noise_m)
+        require_non_negative("pose_noise_rad", self.pose_noise_rad)
+        require_non_negative("pose_latency_s", self.pose_latency_s)
+        if self.control_hz > self.physics_hz:
+            raise ConfigError(
+                f"control_hz ({self.control_hz}) cannot exceed physics_hz ({self.physics_hz})"
+            )
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
+            raise ConfigError(f"seed must be a whole number >= 0, got {self.seed!r}")
+        if len(self.initial_offset) != 3:
+            raise ConfigError("initial_offset must be (along, left, heading)")
+        for i, v in enumerate(self.initial_offset):
+            if not math.isfinite(float(v)):
+                raise ConfigError(f"initial_offset[{i}] must be finite, got {v!r}")
+
+
+@dataclass
+class Resolved:
+    """An ExperimentConfig with its names turned into objects, ready to run."""
+
+    cfg: ExperimentConfig
+    trajectory: Trajectory
+    profile: DisturbanceProfile
+    plant: PlantParams
+    controller: Controller
+
+    def to_dict(self) -> dict[str, Any]:
+        """The fully resolved configuration, JSON-ready (``config.json``)."""
+        c = self.cfg
+        kp, ki = _inner_gains(self.plant)
+        return {
+            "trajectory": self.trajectory.params(),
+            "controller": self.controller.params(),
+            "disturbance": self.profile.to_dict(),
+            "load_kg": c.load_kg,
+            "duration": c.duration,
+            "control_hz": c.control_hz,
+            "physics_hz": c.physics_hz,
+            "seed": c.seed,
+            "settle_s": c.settle_s,
+            "pose_noise_m": c.pose_noise_m,
+            "pose_noise_rad": c.pose_noise_rad,
+            "pose_latency_s": c.pose_latency_s,
+            "initial_offset": list(c.initial_offset),
+            "initial_pose": list(initial_pose(self.trajectory, c.initial_offset)),
+            "robot": to_dict(c.robot),
+            "payload": to_dict(self.plant.payload),
+            "motor": to_dict(c.motor),
+            "inner_loop": {**to_dict(c.inner_loop), "kp_resolved": kp, "ki_resolved": ki},
+        }
+
+
+def _inner_gains(p: PlantParams) -> tuple[float, float]:
+    c = plant_consts(p)
+    return c.kp, c.ki
+
+
+def resolve(cfg: ExperimentConfig) -> Resolved:
+    """Build the trajectory, profile, plant and controller; ConfigError on anything invalid."""
+    traj = make_trajectory(cfg.trajectory, **cfg.trajectory_params)
+    profile = load_profile(cfg.disturbance)
+    plant = PlantParams(
+        robot=cfg.robot,
+        payload=Payload(mass_kg=cfg.load_kg),
+        motor=cfg.motor,
+        inner_loop=cfg.inner_loop,
+        physics_hz=cfg.physics_hz,
+    )
+    ctrl = make_controller(cfg.controller, cfg.robot, cfg.controller_params)
+    return Resolved(cfg, traj, profile, plant, ctrl)
+
+
+def initial_pose(traj: Trajectory, offset: tuple[float, float, float]) -> Pose:
+    """The start pose: ``offset`` (along, left, heading) in the frame of D at t = 0."""
+    ref = traj.sample(0.0)
+    heading = math.atan2(ref.vy, ref.vx) if math.hypot(ref.vx, ref.vy) > 1e-9 else 0.0
+    c, s = math.cos(heading), math.sin(heading)
+    along, left, dth = offset
+    return Pose(ref.x + c * along - s * left, ref.y + s * along + c * left, heading + dth)
+
+
+@dataclass
+class RunResult:
+    """Per-control-step columns (see :data:`COLUMNS`) and timing of one run."""
+
+    data: np.ndarray  #: shape (steps, len(COLUMNS))
+    wall_time_s: float
+    finite: bool
+    config: dict[str, Any]
+    period: float | None = None  #: one loop of the trajectory, s
+
+    def col(self, name: str) -> np.ndarray:
+        return self.data[:, COLUMNS.index(name)]
+
+
+def simulate(
+    cfg: ExperimentConfig | Resolved, progress: Callable[[float], None] | None = None
+) -> RunResult:
+    """Run one closed-loop experiment. ``progress`` is called with the fraction done (0..1)."""
+    rs = cfg if isinstance(cfg, Resolved) else resolve(cfg)
+    c = rs.cfg
+    traj, profile, ctrl = rs.trajectory, rs.profile, rs.controller
+    ctrl.reset()
+    dt = 1.0 / c.physics_hz
+    consts_by_add: dict[float, Any] = {}
+    grid = profile.grid(0.0, dt, round(c.duration * c.physics_hz) + 1)
+
+    def consts_at(t: float) -> Any:
+        add = profile.payload_add_at(t)
+        if add not in consts_by_add:
+            consts_by_add[add] = plant_consts(rs.plant, add)
+        return consts_by_add[add]
+
+    n_ctrl = int(math.floor(c.duration * c.control_hz + 1e-9))
+    total_steps = round(c.duration * c.physics_hz)
+    rng = np.random.default_rng(c.seed)
+    noise = rng.standard_normal((n_ctrl, 3)) * np.array(
+        [c.pose_noise_m, c.pose_noise_m, c.pose_noise_rad]
+    )
+    latency_steps = round(c.pose_latency_s * c.physics_hz)
+    history: list[Any] = []  # past plant states for latency, newest last
+
+    state = initial_state(initial_pose(traj, c.initial_offset))
+    consts = consts_at(0.0)
+    r, b, umax = consts.r, consts.b, consts.u_max
+    rows: list[tuple[float, ...]] = []
+    finite = True
+    report_every = max(1, n_ctrl // 100)
+    t_wall = time.perf_counter()
+    for k in range(n_ctrl):
+        i0 = round(k * c.physics_hz / c.control_hz)
+        i1 = min(round((k + 1) * c.physics_hz / c.control_hz), total_steps)
+        t = i0 * dt
+        consts = consts_at(t)
+        if latency_steps:
+            history.append(state)
+            seen = history[-1 - latency_steps] if len(history) > latency_steps else history[0]
+            del history[: max(0, len(history) - latency_steps - 1)]
+            t_seen = max(0.0, t - latency_steps * dt)
+        else:
+            seen, t_seen = state, t
+        nx, ny, nth = noise[k]
+        measured = Pose(seen.x + nx, seen.y + ny, seen.theta + nth)
+        ref_seen = traj.sample(t_seen)
+        cmd = ctrl.step(t_seen, measured, ref_seen)
+        st = ctrl.status
+        # Ground truth at the true pose and time.
+        true_pose = Pose(state.x, state.y, state.theta)
+        ref = traj.sample(t) if latency_steps else ref_seen
+        te1, te2, tw1, tw2 = tracking_error(true_pose, ref)
+        slip = slip_at(profile, t, state.w_r, state.w_l, r)
+        d1, d2 = slip_disturbance(te1, te2, slip.gd_r, slip.gd_l, slip.eta_dot, b)
+        speed, yaw = body_velocity(state.w_r, state.w_l, r, b, slip.gd_r, slip.gd_l)
+        ed1 = tw1 + yaw * te2 - speed
+        ed2 = tw2 - yaw * te1 - slip.eta_dot
+        # What the observer estimates: everything in e_dot that h(e) v_cmd does not explain
+        # (slip, load through the inner loop's lag, saturation).
+        h11, h12, h21, h22 = h_matrix(te1, te2, r, b)
+        dl1 = ed1 - tw1 - (h11 * cmd.right + h12 * cmd.left)
+        dl2 = ed2 - tw2 - (h21 * cmd.right + h22 * cmd.left)
+        sat = st.saturated or abs(state.u_r) >= umax or abs(state.u_l) >= umax
+        rows.append(
+            (
+                t_seen, measured.x, measured.y, measured.theta,
+                ref_seen.x, ref_seen.y, ref_seen.vx, ref_seen.vy,
+                st.e1, st.e2, st.e1_used,
+                cmd.right, cmd.left, state.w_r, state.w_l,
+                st.dhat1, st.dhat2, d1, d2, dl1, dl2,
+                state.x, state.y, state.theta,
+                math.hypot(te1, te2), state.u_r, state.u_l, float(sat),
+                c.load_kg + profile.payload_add_at(t),
+            )
+        )  # fmt: skip
+        if i1 > i0:
+            state = advance(state, cmd.right, cmd.left, t, i1 - i0, consts, profile, grid, i0)
+        if not (math.isfinite(state.x) and math.isfinite(state.y) and math.isfinite(state.w_r)):
+            finite = False
+            break
+        if progress is not None and k % report_every == 0:
+            progress(k / n_ctrl)
+    wall = time.perf_counter() - t_wall
+    if progress is not None:
+        progress(1.0)
+    data = np.array(rows, dtype=float).reshape(-1, len(COLUMNS))
+    if finite and data.size and not np.isfinite(data[:, : COLUMNS.index("saturated")]).all():
+        finite = False
+    return RunResult(data, wall, finite, rs.to_dict(), traj.period)
