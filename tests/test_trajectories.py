@@ -105,9 +105,7 @@ def test_eight_amplitudes_and_centre() -> None:
     omega=st.floats(0.05, 5.0) | st.floats(-5.0, -0.05),
     t=st.floats(-1000.0, 1000.0),
 )
-def test_circle_derivatives_match_finite_differences(
-    radius: float, omega: float, t: float
-) -> None:
+def test_circle_derivatives_match_finite_differences(radius: float, omega: float, t: float) -> None:
     c = Circle(radius=radius, omega=omega, cx=0.3, cy=-0.2)
     w = abs(omega)
     fd_check(c, t, 1e-4 / w, radius + 1.0, radius * w, radius * w * w)
@@ -120,9 +118,7 @@ def test_circle_derivatives_match_finite_differences(
     omega=st.floats(0.05, 3.0) | st.floats(-3.0, -0.05),
     t=st.floats(-1000.0, 1000.0),
 )
-def test_eight_derivatives_match_finite_differences(
-    amp_x: float, amp_y: float, omega: float, t: float
-) -> None:
+def test_eight_derivatives_match_finite_differences(amp_x: float, amp_y: float, omega: float, t: float) -> None:
     e = Eight(amp_x=amp_x, amp_y=amp_y, omega=omega)
     w = abs(omega)
     amp = max(amp_x, amp_y)
@@ -146,9 +142,7 @@ def _square_breaks(sq: Square) -> list[float]:
     frac=st.floats(0.0, 0.49),
     t=st.floats(-500.0, 500.0),
 )
-def test_square_derivatives_match_finite_differences(
-    side: float, speed: float, frac: float, t: float
-) -> None:
+def test_square_derivatives_match_finite_differences(side: float, speed: float, frac: float, t: float) -> None:
     sq = Square(side=side, speed=speed, cx=0.5, cy=-0.5, corner_radius=frac * side)
     h = 1e-5 * sq.period
     phase = t % sq.period
@@ -169,9 +163,7 @@ def _random_waypoints(data: st.DataObject, interpolation: str) -> Waypoints:
 
 @FAST
 @given(data=st.data(), interpolation=st.sampled_from(["cubic", "linear"]))
-def test_waypoints_derivatives_match_finite_differences(
-    data: st.DataObject, interpolation: str
-) -> None:
+def test_waypoints_derivatives_match_finite_differences(data: st.DataObject, interpolation: str) -> None:
     w = _random_waypoints(data, interpolation)
     t = data.draw(st.floats(w.t[0] - 2.0, w.t[-1] + 2.0))
     h = 1e-5
@@ -189,13 +181,9 @@ def test_square_starts_bottom_left_and_period() -> None:
     assert sq.period == pytest.approx(4 * 2.0 / 0.5)
     s = sq.sample(0.0)
     assert (s.x, s.y) == pytest.approx((0.0, 2.0))
-    assert (s.vx, s.vy) == pytest.approx(
-        (0.5, 0.0)
-    )  # first side heads +x: counter-clockwise
+    assert (s.vx, s.vy) == pytest.approx((0.5, 0.0))  # first side heads +x: counter-clockwise
     # corners after each side, in counter-clockwise order
-    for k, corner in enumerate(
-        [(2.0, 2.0), (2.0, 4.0), (0.0, 4.0), (0.0, 2.0)], start=1
-    ):
+    for k, corner in enumerate([(2.0, 2.0), (2.0, 4.0), (0.0, 4.0), (0.0, 2.0)], start=1):
         c = sq.sample(k * 4.0)
         assert (c.x, c.y) == pytest.approx(corner, abs=1e-9)
     # straights: acceleration reported 0; direction per side
@@ -206,9 +194,7 @@ def test_square_starts_bottom_left_and_period() -> None:
 
 @FAST
 @given(side=st.floats(0.1, 10.0), speed=st.floats(0.01, 3.0), t=st.floats(-1e4, 1e4))
-def test_square_on_perimeter_constant_speed_periodic(
-    side: float, speed: float, t: float
-) -> None:
+def test_square_on_perimeter_constant_speed_periodic(side: float, speed: float, t: float) -> None:
     sq = Square(side=side, speed=speed, cx=-1.0, cy=2.0)
     s = sq.sample(t)
     half = side / 2
@@ -227,9 +213,7 @@ def test_rounded_square_geometry() -> None:
     assert sq.perimeter == pytest.approx(perimeter)
     assert sq.period == pytest.approx(perimeter / v)
     s0 = sq.sample(0.0)
-    assert (s0.x, s0.y) == pytest.approx(
-        (-1.0 + r, -1.0)
-    )  # start of the first straight
+    assert (s0.x, s0.y) == pytest.approx((-1.0 + r, -1.0))  # start of the first straight
     # middle of the first arc: 45 degrees round the corner centred on (0.5, -0.5)
     tm = (side - 2 * r + 0.25 * math.pi * r) / v
     s = sq.sample(tm)
@@ -246,9 +230,7 @@ def test_rounded_square_geometry() -> None:
     speed=st.floats(0.05, 2.0),
     t=st.floats(0.0, 1e3),
 )
-def test_rounded_square_on_path_with_constant_speed(
-    side: float, frac: float, speed: float, t: float
-) -> None:
+def test_rounded_square_on_path_with_constant_speed(side: float, frac: float, speed: float, t: float) -> None:
     r = frac * side
     sq = Square(side=side, speed=speed, corner_radius=r)
     s = sq.sample(t)
@@ -259,9 +241,7 @@ def test_rounded_square_on_path_with_constant_speed(
     ey = max(abs(s.y) - (half - r), 0.0)
     assert math.hypot(ex, ey) == pytest.approx(r, rel=1e-9, abs=1e-12)
     a = math.hypot(s.ax, s.ay)
-    assert a == pytest.approx(0.0, abs=1e-12) or a == pytest.approx(
-        speed**2 / r, rel=1e-9
-    )
+    assert a == pytest.approx(0.0, abs=1e-12) or a == pytest.approx(speed**2 / r, rel=1e-9)
 
 
 @pytest.mark.parametrize("frac", [0.05, 0.25, 0.45])
@@ -311,12 +291,8 @@ def test_waypoints_linear_vs_cubic() -> None:
     assert cub.interpolation == "cubic"
     assert cub.sample(0.25).x != pytest.approx(0.5)  # curved, not linear
     # natural boundary conditions: zero acceleration at both ends
-    assert (cub.sample(0.0).ax, cub.sample(0.0).ay) == pytest.approx(
-        (0.0, 0.0), abs=1e-12
-    )
-    assert (cub.sample(3.0).ax, cub.sample(3.0).ay) == pytest.approx(
-        (0.0, 0.0), abs=1e-12
-    )
+    assert (cub.sample(0.0).ax, cub.sample(0.0).ay) == pytest.approx((0.0, 0.0), abs=1e-12)
+    assert (cub.sample(3.0).ax, cub.sample(3.0).ay) == pytest.approx((0.0, 0.0), abs=1e-12)
     # C2 through the inner knot
     lo, hi = cub.sample(1.0 - 1e-9), cub.sample(1.0 + 1e-9)
     assert hi[1:] == pytest.approx(lo[1:], abs=1e-6)
@@ -326,9 +302,7 @@ def test_two_point_cubic_is_constant_speed_line() -> None:
     w = Waypoints([1.0, 3.0], [0.0, 2.0], [1.0, 0.0])
     for t in [1.0, 1.5, 2.0, 2.9]:
         s = w.sample(t)
-        assert s[1:] == pytest.approx(
-            (t - 1.0, 1.0 - (t - 1.0) / 2, 1.0, -0.5, 0.0, 0.0)
-        )
+        assert s[1:] == pytest.approx((t - 1.0, 1.0 - (t - 1.0) / 2, 1.0, -0.5, 0.0, 0.0))
 
 
 def test_waypoints_match_scipy_spline() -> None:
@@ -395,9 +369,9 @@ def test_bad_csv_files(tmp_path: Path, text: str, fragments: list[str]) -> None:
 
 def test_unreadable_csv_file(tmp_path: Path) -> None:
     missing = tmp_path / "nope.csv"
-    with pytest.raises(ConfigError, match="nope.csv"):
+    with pytest.raises(ConfigError, match=r"nope\.csv"):
         Waypoints.from_csv(missing)
-    with pytest.raises(ConfigError, match="nope.csv"):
+    with pytest.raises(ConfigError, match=r"nope\.csv"):
         make_trajectory("waypoints", file=str(missing))
     with pytest.raises(ConfigError, match="cannot read"):
         Waypoints.from_csv(tmp_path)  # a directory
@@ -441,9 +415,7 @@ def test_unreadable_csv_file(tmp_path: Path) -> None:
         (lambda: Waypoints([0, 1], [0, 1], [0, 1], "quadratic"), "interpolation"),
     ],
 )
-def test_validation_errors_name_the_parameter(
-    factory: Callable[[], object], fragment: str
-) -> None:
+def test_validation_errors_name_the_parameter(factory: Callable[[], object], fragment: str) -> None:
     with pytest.raises(ConfigError) as err:
         factory()
     assert fragment in str(err.value)

@@ -78,8 +78,9 @@ def _config(source: str, where: str, values: Mapping[str, Any]) -> ExperimentCon
     return cfg
 
 
-def load_campaign(path: Path) -> Campaign:
+def load_campaign(path: str | Path) -> Campaign:
     """Parse and fully validate a campaign file (every run resolves) before anything runs."""
+    path = Path(path)
     source = str(path)
     try:
         data = tomllib.loads(path.read_text())
@@ -90,6 +91,9 @@ def load_campaign(path: Path) -> Campaign:
     unknown = set(data) - {"description", "defaults", "matrix", "runs"}
     if unknown:
         raise ConfigError(f"{source}: unknown top-level keys {sorted(unknown)}")
+    for key, kind in (("defaults", dict), ("matrix", dict), ("runs", list)):
+        if key in data and not isinstance(data[key], kind):
+            raise ConfigError(f"{source}: {key} must be a {'table' if kind is dict else 'list of tables'}")
     defaults = dict(data.get("defaults", {}))
     matrix = data.get("matrix", {})
     for key, values in matrix.items():
@@ -104,8 +108,12 @@ def load_campaign(path: Path) -> Campaign:
             varying = [k for k in keys if len(matrix[k]) > 1] or keys
             planned.append(PlannedRun("_".join(_label(k, labels[k]) for k in varying), cfg, labels))
     for i, extra in enumerate(data.get("runs", [])):
+        if not isinstance(extra, dict):
+            raise ConfigError(f"{source}: runs[{i}] must be a table")
         extra = dict(extra)
         name = str(extra.pop("name", f"run{i + 1}"))
+        if not _label("name", name) or _label("name", name).startswith("."):
+            raise ConfigError(f"{source}: runs[{i}]: name {name!r} does not make a usable folder name")
         cfg = _config(source, f"runs[{i}]", {**defaults, **extra})
         planned.append(PlannedRun(_label("name", name), cfg, {"name": name, **extra}))
     if not planned:
@@ -210,17 +218,28 @@ def summary_table(rows: Iterable[dict[str, Any]]) -> list[str]:
         if v is not None and r.get("finite") and (key not in best or v < best[key]):
             best[key] = v
     head = ["trajectory", "disturbance", "load (kg)", "rate (Hz)", "controller"] + [h for _, h, _ in SUMMARY_FIELDS]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines = ["| " + " | ".join(_md(h) for h in head) + " |", "|" + "---|" * len(head)]
     for r in rows:
-        cells = [str(r["trajectory"]), str(r["disturbance"]), f"{r['load_kg']:g}", f"{r['control_hz']:g}", str(r["controller"])]
-        for key, _, scale in SUMMARY_FIELDS:
-            cells.append(_fmt(r.get(key), scale))
+        cells = [
+            str(r["trajectory"]),
+            str(r["disturbance"]),
+            f"{r['load_kg']:g}",
+            f"{r['control_hz']:g}",
+            str(r["controller"]),
+        ]
+        for field, _, scale in SUMMARY_FIELDS:
+            cells.append(_fmt(r.get(field), scale))
         if best.get(tuple(r[k] for k in cell_keys)) == r.get("steady_rms_error_m"):
             cells[5] = f"**{cells[5]}**"
         if not r.get("finite", True):
             cells[4] += " (diverged)"
-        lines.append("| " + " | ".join(cells) + " |")
+        lines.append("| " + " | ".join(_md(c) for c in cells) + " |")
     return lines
+
+
+def _md(text: str) -> str:
+    """``text`` safe inside a Markdown table cell (a bare ``|`` would start a new column)."""
+    return text.replace("|", "\\|")
 
 
 def _fmt(v: Any, scale: float) -> str:

@@ -51,7 +51,10 @@ def add_experiment_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--controller", default="dob", help=f"one of {', '.join(CONTROLLERS)} (default dob)")
     p.add_argument(
-        "--param", action="append", metavar="KEY=VALUE", help="controller parameter, repeatable (e.g. lambda1=3, delta=0.005)"
+        "--param",
+        action="append",
+        metavar="KEY=VALUE",
+        help="controller parameter, repeatable (e.g. lambda1=3, delta=0.005)",
     )
     p.add_argument(
         "--disturbance",
@@ -140,9 +143,11 @@ def format_metrics(m: dict[str, Any]) -> str:
 
 def cmd_campaign_run(a: argparse.Namespace) -> int:
     from wmr.campaign import load_campaign, run_campaign
+    from wmr.experiment import check_out_dir
 
     campaign = load_campaign(Path(a.file))
     out = Path(a.out)
+    check_out_dir(out, a.force)  # before the banner, so a refusal is one line
     print(f"{len(campaign.runs)} runs from {a.file} -> {out}/", file=sys.stderr)
     rows = run_campaign(campaign, out, force=a.force, progress=not a.quiet, report=not a.no_report)
     print(f"wrote {out}/summary.md and {out}/summary.json ({len(rows)} runs)")

@@ -185,9 +185,13 @@ LOAD_STEP = DisturbanceProfile(
     }
 )
 
-BUILTIN_PROFILES: dict[str, DisturbanceProfile] = {
-    p.name: p for p in (NONE, PAPER, REALISTIC, LOAD_STEP)
-}
+BUILTIN_PROFILES: dict[str, DisturbanceProfile] = {p.name: p for p in (NONE, PAPER, REALISTIC, LOAD_STEP)}
+
+
+def _items(name: str, data: Any) -> list[Any] | tuple[Any, ...]:
+    if not isinstance(data, (list, tuple)):
+        raise ConfigError(f"{name} must be a list of tables, got {data!r}")
+    return data
 
 
 def _signal_from(name: str, data: Any) -> Signal:
@@ -199,7 +203,7 @@ def _signal_from(name: str, data: Any) -> Signal:
     if unknown:
         raise ConfigError(f"{name}: unknown keys {sorted(unknown)} (use offset, sines, steps)")
     sines = []
-    for i, s in enumerate(data.get("sines", ())):
+    for i, s in enumerate(_items(f"{name}.sines", data.get("sines", ()))):
         try:
             sines.append(
                 Sine(
@@ -211,7 +215,7 @@ def _signal_from(name: str, data: Any) -> Signal:
         except (KeyError, TypeError, AttributeError):
             raise ConfigError(f"{name}.sines[{i}] needs amplitude and omega") from None
     steps = []
-    for i, s in enumerate(data.get("steps", ())):
+    for i, s in enumerate(_items(f"{name}.steps", data.get("steps", ()))):
         try:
             steps.append(
                 Step(
@@ -241,7 +245,7 @@ def profile_from_dict(data: Mapping[str, Any], source: str = "profile") -> Distu
         if key in data:
             kwargs[key] = _signal_from(f"{source}: {key}", data[key])
     changes = []
-    for i, ch in enumerate(data.get("payload_changes", ())):
+    for i, ch in enumerate(_items(f"{source}: payload_changes", data.get("payload_changes", ()))):
         try:
             t = require_finite(f"{source}: payload_changes[{i}].t", ch["t"])
             add = require_finite(f"{source}: payload_changes[{i}].add_kg", ch["add_kg"])
@@ -259,8 +263,7 @@ def load_profile(spec: str) -> DisturbanceProfile:
     path = Path(spec)
     if path.suffix not in (".toml", ".json"):
         raise ConfigError(
-            f"unknown disturbance {spec!r}: use one of {sorted(BUILTIN_PROFILES)} "
-            "or a .toml/.json profile file"
+            f"unknown disturbance {spec!r}: use one of {sorted(BUILTIN_PROFILES)} or a .toml/.json profile file"
         )
     try:
         text = path.read_text()

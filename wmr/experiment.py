@@ -68,6 +68,7 @@ def run_experiment(
     """
     rs = cfg if isinstance(cfg, Resolved) else resolve(cfg)
     check_out_dir(out, force)
+    out = Path(os.path.abspath(out))  # "." or "a/.." would otherwise have no usable name or parent
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
@@ -86,8 +87,7 @@ def run_experiment(
                 run,
                 metrics,
                 tmp / "report.png",
-                title or f"{c.trajectory} / {c.controller} / {c.disturbance} / {c.load_kg:g} kg "
-                f"/ {c.control_hz:g} Hz",
+                title or f"{c.trajectory} / {c.controller} / {c.disturbance} / {c.load_kg:g} kg / {c.control_hz:g} Hz",
                 c.settle_s,
             )
         if out.exists():

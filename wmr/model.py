@@ -51,9 +51,7 @@ def h_matrix(e1: float, e2: float, r: float, b: float) -> tuple[float, float, fl
     )
 
 
-def slip_disturbance(
-    e1: float, e2: float, gd_r: float, gd_l: float, eta_dot: float, b: float
-) -> tuple[float, float]:
+def slip_disturbance(e1: float, e2: float, gd_r: float, gd_l: float, eta_dot: float, b: float) -> tuple[float, float]:
     """d of eq (8) from the longitudinal slip rates gamma_dot (m/s) and the lateral eta_dot (m/s)."""
     yaw = (gd_r - gd_l) / (2.0 * b)
     return e2 * yaw - (gd_r + gd_l) / 2.0, -e1 * yaw - eta_dot
@@ -93,7 +91,8 @@ def plant_consts(p: PlantParams, extra_payload_kg: float = 0.0) -> PlantConsts:
     base = r * r / (4.0 * b * b)
     i11 = base * (rb.m * b * b + rb.I_t) + rb.I_w
     i12 = base * (rb.m * b * b - rb.I_t)
-    # Inner-loop gains are designed for the nominal robot (the MCU does not know the payload).
+    # Inner-loop gains are designed once, for the robot as configured at the start (payload
+    # included); payload changes during a run (extra_payload_kg) are unknown to the MCU.
     kp, ki = design_inner_loop(p.robot.with_payload(p.payload), p.motor, p.inner_loop)
     return PlantConsts(
         r=r,

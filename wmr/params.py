@@ -72,12 +72,7 @@ class RobotParams:
         m_new = self.m_G + payload.mass_kg
         a_new = (self.m_G * self.a + payload.mass_kg * xp) / m_new
         # Parallel-axis theorem about the new centre of mass.
-        i_new = (
-            self.I_G
-            + self.m_G * (self.a - a_new) ** 2
-            + payload.inertia_kgm2
-            + payload.mass_kg * (xp - a_new) ** 2
-        )
+        i_new = self.I_G + self.m_G * (self.a - a_new) ** 2 + payload.inertia_kgm2 + payload.mass_kg * (xp - a_new) ** 2
         return dataclasses.replace(self, m_G=m_new, a=a_new, I_G=i_new)
 
 
@@ -139,9 +134,7 @@ def wheel_inertia(robot: RobotParams) -> float:
     return robot.r**2 * (robot.m * robot.b**2 + robot.I_t) / (4.0 * robot.b**2) + robot.I_w
 
 
-def design_inner_loop(
-    robot: RobotParams, motor: MotorParams, loop: InnerLoopParams
-) -> tuple[float, float]:
+def design_inner_loop(robot: RobotParams, motor: MotorParams, loop: InnerLoopParams) -> tuple[float, float]:
     """PI gains (kp, ki) for ``loop``: explicit values win, the rest come from pole cancellation."""
     j = wheel_inertia(robot)
     pole = motor.damping / j  # rad/s

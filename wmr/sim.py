@@ -86,9 +86,7 @@ class ExperimentConfig:
         require_non_negative("pose_noise_rad", self.pose_noise_rad)
         require_non_negative("pose_latency_s", self.pose_latency_s)
         if self.control_hz > self.physics_hz:
-            raise ConfigError(
-                f"control_hz ({self.control_hz}) cannot exceed physics_hz ({self.physics_hz})"
-            )
+            raise ConfigError(f"control_hz ({self.control_hz}) cannot exceed physics_hz ({self.physics_hz})")
         if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
             raise ConfigError(f"seed must be a whole number >= 0, got {self.seed!r}")
         if len(self.initial_offset) != 3:
@@ -177,9 +175,7 @@ class RunResult:
         return self.data[:, COLUMNS.index(name)]
 
 
-def simulate(
-    cfg: ExperimentConfig | Resolved, progress: Callable[[float], None] | None = None
-) -> RunResult:
+def simulate(cfg: ExperimentConfig | Resolved, progress: Callable[[float], None] | None = None) -> RunResult:
     """Run one closed-loop experiment. ``progress`` is called with the fraction done (0..1)."""
     rs = cfg if isinstance(cfg, Resolved) else resolve(cfg)
     c = rs.cfg
@@ -195,12 +191,10 @@ def simulate(
             consts_by_add[add] = plant_consts(rs.plant, add)
         return consts_by_add[add]
 
-    n_ctrl = int(math.floor(c.duration * c.control_hz + 1e-9))
+    n_ctrl = math.floor(c.duration * c.control_hz + 1e-9)
     total_steps = round(c.duration * c.physics_hz)
     rng = np.random.default_rng(c.seed)
-    noise = rng.standard_normal((n_ctrl, 3)) * np.array(
-        [c.pose_noise_m, c.pose_noise_m, c.pose_noise_rad]
-    )
+    noise = rng.standard_normal((n_ctrl, 3)) * np.array([c.pose_noise_m, c.pose_noise_m, c.pose_noise_rad])
     latency_steps = round(c.pose_latency_s * c.physics_hz)
     history: list[Any] = []  # past plant states for latency, newest last
 

@@ -43,9 +43,7 @@ __all__ = [
 ]
 
 # Building RefSample through tuple.__new__ skips NamedTuple.__new__ (about 150 ns a sample).
-_new_sample = cast(
-    "Callable[[type[RefSample], tuple[float, ...]], RefSample]", tuple.__new__
-)
+_new_sample = cast("Callable[[type[RefSample], tuple[float, ...]], RefSample]", tuple.__new__)
 
 
 def _require_nonzero(name: str, value: object) -> float:
@@ -99,9 +97,7 @@ class Circle(Trajectory):
     name = "circle"
     __slots__ = ("_rw", "_rw2", "cx", "cy", "omega", "radius")
 
-    def __init__(
-        self, radius: float = 1.0, omega: float = 0.1, cx: float = 0.0, cy: float = 0.0
-    ) -> None:
+    def __init__(self, radius: float = 1.0, omega: float = 0.1, cx: float = 0.0, cy: float = 0.0) -> None:
         self.radius = require_positive("circle: radius", radius)
         self.omega = _require_nonzero("circle: omega", omega)
         self.cx = require_finite("circle: cx", cx)
@@ -243,9 +239,7 @@ class Square(Trajectory):
         r = require_non_negative("square: corner_radius", corner_radius)
         h = 0.5 * self.side
         if r >= h:
-            raise ConfigError(
-                f"square: corner_radius must be less than side/2 = {h!r}, got {corner_radius!r}"
-            )
+            raise ConfigError(f"square: corner_radius must be less than side/2 = {h!r}, got {corner_radius!r}")
         self.corner_radius = r
         self._straight = self.side - 2.0 * r  #: length of each straight, m
         self._piece = self._straight + 0.5 * math.pi * r  #: straight + following arc, m
@@ -258,9 +252,7 @@ class Square(Trajectory):
             px = self.cx + h * nx + (r - h) * dx
             py = self.cy + h * ny + (r - h) * dy
             starts.append((px, py))
-            centres.append(
-                (px + self._straight * dx - r * nx, py + self._straight * dy - r * ny)
-            )
+            centres.append((px + self._straight * dx - r * nx, py + self._straight * dy - r * ny))
         self._starts = tuple(starts)
         self._centres = tuple(centres)
         self._acc = self.speed * self.speed / r if r > 0.0 else 0.0
@@ -281,9 +273,7 @@ class Square(Trajectory):
         if u <= straight or r == 0.0:
             u = min(u, straight)
             px, py = self._starts[k]
-            return _new_sample(
-                RefSample, (t, px + u * dx, py + u * dy, v * dx, v * dy, 0.0, 0.0)
-            )
+            return _new_sample(RefSample, (t, px + u * dx, py + u * dy, v * dx, v * dy, 0.0, 0.0))
         alpha = (u - straight) / r
         ca = math.cos(alpha)
         sa = math.sin(alpha)
@@ -333,13 +323,9 @@ def _as_vector(name: str, values: object) -> list[float]:
     try:
         arr = np.asarray(values, dtype=float)
     except (TypeError, ValueError):
-        raise ConfigError(
-            f"waypoints: {name} must be a list of numbers, got {values!r}"
-        ) from None
+        raise ConfigError(f"waypoints: {name} must be a list of numbers, got {values!r}") from None
     if arr.ndim != 1:
-        raise ConfigError(
-            f"waypoints: {name} must be one-dimensional, got shape {arr.shape}"
-        )
+        raise ConfigError(f"waypoints: {name} must be one-dimensional, got shape {arr.shape}")
     out: list[float] = arr.tolist()
     for i, v in enumerate(out):
         if not math.isfinite(v):
@@ -381,24 +367,19 @@ class Waypoints(Trajectory):
     ) -> None:
         if interpolation not in _INTERPOLATIONS:
             raise ConfigError(
-                f"waypoints: interpolation must be one of {', '.join(_INTERPOLATIONS)}, "
-                f"got {interpolation!r}"
+                f"waypoints: interpolation must be one of {', '.join(_INTERPOLATIONS)}, got {interpolation!r}"
             )
         tt = _as_vector("t", t)
         xx = _as_vector("x", x)
         yy = _as_vector("y", y)
         if not (len(tt) == len(xx) == len(yy)):
-            raise ConfigError(
-                f"waypoints: t, x and y must have the same length, got {len(tt)}, {len(xx)}, "
-                f"{len(yy)}"
-            )
+            raise ConfigError(f"waypoints: t, x and y must have the same length, got {len(tt)}, {len(xx)}, {len(yy)}")
         if len(tt) < 2:
             raise ConfigError(f"waypoints: need at least 2 points, got {len(tt)}")
         for i in range(1, len(tt)):
             if not tt[i] > tt[i - 1]:
                 raise ConfigError(
-                    f"waypoints: t must be strictly increasing, but t[{i}] = {tt[i]!r} <= "
-                    f"t[{i - 1}] = {tt[i - 1]!r}"
+                    f"waypoints: t must be strictly increasing, but t[{i}] = {tt[i]!r} <= t[{i - 1}] = {tt[i - 1]!r}"
                 )
         self.t = tt
         self.x = xx
@@ -409,11 +390,9 @@ class Waypoints(Trajectory):
         # Per segment: (x3, x2, x1, x0, y3, y2, y1, y0), the powers of (t - t_i).
         coef: list[tuple[float, ...]] = []
         if interpolation == "cubic":
-            from scipy.interpolate import CubicSpline  # type: ignore[import-untyped]
+            from scipy.interpolate import CubicSpline
 
-            spline = CubicSpline(
-                np.array(tt), np.column_stack([xx, yy]), bc_type="natural"
-            )
+            spline = CubicSpline(np.array(tt), np.column_stack([xx, yy]), bc_type="natural")
             c = spline.c  # shape (4, n - 1, 2), highest power first
             for i in range(len(tt) - 1):
                 coef.append(tuple(float(v) for v in (*c[:, i, 0], *c[:, i, 1])))
@@ -446,9 +425,7 @@ class Waypoints(Trajectory):
             if any(cell.strip() for cell in row)
         ]
         if not lines:
-            raise ConfigError(
-                f"waypoints: file {fname!r} is empty, expected a header t,x,y"
-            )
+            raise ConfigError(f"waypoints: file {fname!r} is empty, expected a header t,x,y")
         header_line, header = lines[0]
         names = [h.lower() for h in header]
         index: dict[str, int] = {}
@@ -470,13 +447,11 @@ class Waypoints(Trajectory):
                     value = float(cell)
                 except ValueError:
                     raise ConfigError(
-                        f"waypoints: file {fname!r} line {lineno} column {col!r}: "
-                        f"not a number: {cell!r}"
+                        f"waypoints: file {fname!r} line {lineno} column {col!r}: not a number: {cell!r}"
                     ) from None
                 if not math.isfinite(value):
                     raise ConfigError(
-                        f"waypoints: file {fname!r} line {lineno} column {col!r}: "
-                        f"must be finite, got {cell!r}"
+                        f"waypoints: file {fname!r} line {lineno} column {col!r}: must be finite, got {cell!r}"
                     )
                 data[col].append(value)
             ts = data["t"]
@@ -486,9 +461,7 @@ class Waypoints(Trajectory):
                     f"increasing, got {ts[-1]!r} after {ts[-2]!r} (row {len(ts) - 1})"
                 )
         if len(data["t"]) < 2:
-            raise ConfigError(
-                f"waypoints: file {fname!r} needs at least 2 data rows, got {len(data['t'])}"
-            )
+            raise ConfigError(f"waypoints: file {fname!r} needs at least 2 data rows, got {len(data['t'])}")
         return cls(data["t"], data["x"], data["y"], interpolation, source=fname)
 
     def sample(self, t: float) -> RefSample:
@@ -569,15 +542,12 @@ def make_trajectory(name: str, **params: Any) -> Trajectory:
     key = str(name).strip().lower()
     cls = TRAJECTORIES.get(key)
     if cls is None:
-        raise ConfigError(
-            f"unknown trajectory {name!r}; known trajectories: {', '.join(TRAJECTORIES)}"
-        )
+        raise ConfigError(f"unknown trajectory {name!r}; known trajectories: {', '.join(TRAJECTORIES)}")
     accepted = _accepted(cls)
     unknown = [k for k in params if k not in accepted]
     if unknown:
         raise ConfigError(
-            f"{key}: unknown parameter(s) {', '.join(repr(k) for k in unknown)}; "
-            f"accepted: {', '.join(accepted)}"
+            f"{key}: unknown parameter(s) {', '.join(repr(k) for k in unknown)}; accepted: {', '.join(accepted)}"
         )
     if cls is Waypoints:
         interpolation = params.get("interpolation", "cubic")
@@ -585,9 +555,7 @@ def make_trajectory(name: str, **params: Any) -> Trajectory:
         if arrays:
             if len(arrays) < 3:
                 missing = [k for k in ("t", "x", "y") if k not in params]
-                raise ConfigError(
-                    f"waypoints: missing parameter(s) {', '.join(missing)}"
-                )
+                raise ConfigError(f"waypoints: missing parameter(s) {', '.join(missing)}")
             file = params.get("file")
             return Waypoints(
                 params["t"],
@@ -597,8 +565,6 @@ def make_trajectory(name: str, **params: Any) -> Trajectory:
                 source=None if file is None else str(file),
             )
         if "file" not in params:
-            raise ConfigError(
-                "waypoints: needs parameter file (a CSV path) or t, x and y"
-            )
+            raise ConfigError("waypoints: needs parameter file (a CSV path) or t, x and y")
         return Waypoints.from_csv(params["file"], interpolation)
     return cls(**params)

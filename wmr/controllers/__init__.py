@@ -6,13 +6,13 @@ import dataclasses
 from collections.abc import Callable, Mapping
 from typing import Any
 
-from wmr.controllers.base import Controller, ControllerStatus, ControlLaw, clamp_wheels
+from wmr.controllers.base import ControlLaw, Controller, ControllerStatus, clamp_wheels
 from wmr.controllers.dob import DobLaw, DobParams, SwitchingLaw
 from wmr.controllers.peers import KanayamaLaw, KanayamaParams, PurePursuitLaw, PurePursuitParams
 from wmr.errors import ConfigError
 from wmr.params import RobotParams
 
-__all__ = ["CONTROLLERS", "Controller", "ControllerStatus", "ControlLaw", "clamp_wheels", "make_controller"]
+__all__ = ["CONTROLLERS", "ControlLaw", "Controller", "ControllerStatus", "clamp_wheels", "make_controller"]
 
 # name -> (params class, law class, defaults that define the variant, one-line description)
 CONTROLLERS: dict[str, tuple[type, Callable[..., ControlLaw], dict[str, Any], str]] = {
@@ -45,9 +45,7 @@ def make_controller(
     }
     for key, raw in (overrides or {}).items():
         if key not in fields:
-            raise ConfigError(
-                f"controller {name} has no parameter {key!r}; it takes {sorted(fields)}"
-            )
+            raise ConfigError(f"controller {name} has no parameter {key!r}; it takes {sorted(fields)}")
         values[key] = _coerce(key, raw, fields[key].type)
     return Controller(law_cls(params_cls(**values), name=name))
 

@@ -28,9 +28,7 @@ class ControlLaw(Protocol):
     def initial_state(self) -> Any:
         """State before the first step."""
 
-    def update(
-        self, state: Any, t: float, pose: Pose, ref: RefSample
-    ) -> tuple[Any, WheelCommand, ControllerStatus]:
+    def update(self, state: Any, t: float, pose: Pose, ref: RefSample) -> tuple[Any, WheelCommand, ControllerStatus]:
         """One control step at time ``t`` (s) with the measured pose and the reference at ``t``."""
 
     def params(self) -> dict[str, Any]:

@@ -28,8 +28,9 @@ Observer, discretised for a sample time dt that may vary from step to step (``ob
 
 - ``"exact"`` (default): d_meas = (e_k - e_{k-1})/dt - mean(T r_D_dot + h v_{k-1}) over the
   interval (trapezoid), d_hat_k = a d_hat_{k-1} + (1 - a) d_meas, a = exp(-L dt). This is the
-  exact discretisation of d_hat' = L(d - d_hat) for piecewise-constant d: stable for any L dt,
-  unbiased for a constant disturbance.
+  exact discretisation of d_hat' = L(d - d_hat) for piecewise-constant d: stable for any L dt;
+  for a constant disturbance the bias is only the trapezoid's O(dt^2) error on h(e(t)) v while
+  e still turns, zero once e settles.
 - ``"euler"``: forward Euler of eq (14) as printed, i.e. the same with a = 1 - L dt and the
   rectangle rule. Unstable once L dt > 2 (L = 100 at 30 Hz gives 3.3); kept to show that.
 - ``"off"``: d_hat = 0 (the ``nodob`` controller).
@@ -50,6 +51,7 @@ from wmr.model import h_matrix, tracking_error
 from wmr.types import Pose, RefSample, WheelCommand
 
 DELTA_MODES = ("hysteresis", "sign", "reference")
+MIN_DT = 1e-6  #: s; samples closer than this to the last one are treated as repeats
 OBSERVERS = ("exact", "euler", "off")
 
 
@@ -124,10 +126,7 @@ class DobLaw:
             if abs(soft) < 1e-3:
                 soft = 1e-3 if soft >= 0.0 else -1e-3
             return p.delta / soft, prev_sign
-        if p.delta_mode == "sign" or first:
-            s = _sign_of(e1)
-        else:
-            s = prev_sign
+        s = _sign_of(e1) if p.delta_mode == "sign" or first else prev_sign
         return s * p.delta, s
 
     def feeds_forward(self) -> bool:
@@ -139,8 +138,12 @@ class DobLaw:
     ) -> tuple[DobState, WheelCommand, ControllerStatus]:
         p = self.p
         if not inputs_finite(t, pose, ref):
-            return st, WheelCommand(0.0, 0.0), ControllerStatus(
-                math.nan, math.nan, math.nan, st.dhat1, st.dhat2, True, "invalid-input"
+            # The wheels now get (0, 0), not st.v_r/v_l: the observer cannot account for the
+            # switch, so the next valid sample restarts its interval (t = NaN), keeping d_hat.
+            return (
+                st._replace(t=math.nan),
+                WheelCommand(0.0, 0.0),
+                ControllerStatus(math.nan, math.nan, math.nan, st.dhat1, st.dhat2, True, "invalid-input"),
             )
         e1, e2, w1, w2 = tracking_error(pose, ref)
         first = math.isnan(st.t)
@@ -151,7 +154,7 @@ class DobLaw:
         dt = 0.0 if first else t - st.t
         if first:
             mode = "init"
-        elif dt <= 0.0:
+        elif dt < MIN_DT:
             # Same (or older) timestamp again: nothing new to learn, repeat the last command.
             status = ControllerStatus(e1, e2, e1u, dhat1, dhat2, False, "hold")
             return st, WheelCommand(st.v_r, st.v_l), status
@@ -183,9 +186,7 @@ class DobLaw:
             blend = 1.0 - abs(e1) / p.delta
             yaw += blend * yaw_ff
             speed += blend * e2 * yaw_ff
-        right, left, sat = clamp_wheels(
-            (speed + p.b * yaw) / p.r, (speed - p.b * yaw) / p.r, p.wheel_speed_limit
-        )
+        right, left, sat = clamp_wheels((speed + p.b * yaw) / p.r, (speed - p.b * yaw) / p.r, p.wheel_speed_limit)
         if not (math.isfinite(dhat1) and math.isfinite(dhat2)):
             # A diverged observer (only the euler variant can) must not reach the wheels.
             right, left, sat, mode = 0.0, 0.0, True, "invalid-input"

@@ -59,9 +59,7 @@ class KanayamaLaw:
     def initial_state(self) -> float:
         return math.nan  # last reference heading, kept for stops where the heading is undefined
 
-    def update(
-        self, st: float, t: float, pose: Pose, ref: RefSample
-    ) -> tuple[float, WheelCommand, ControllerStatus]:
+    def update(self, st: float, t: float, pose: Pose, ref: RefSample) -> tuple[float, WheelCommand, ControllerStatus]:
         p = self.p
         if not inputs_finite(t, pose, ref):
             return st, WheelCommand(0.0, 0.0), _invalid()
@@ -110,9 +108,7 @@ class PurePursuitLaw:
     def initial_state(self) -> None:
         return None
 
-    def update(
-        self, st: None, t: float, pose: Pose, ref: RefSample
-    ) -> tuple[None, WheelCommand, ControllerStatus]:
+    def update(self, st: None, t: float, pose: Pose, ref: RefSample) -> tuple[None, WheelCommand, ControllerStatus]:
         p = self.p
         if not inputs_finite(t, pose, ref):
             return st, WheelCommand(0.0, 0.0), _invalid()

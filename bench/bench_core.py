@@ -1,0 +1,184 @@
+"""Benchmarks of the core: controller step time and simulation speed (``make bench``).
+
+Every figure is reported next to a reference measured in the same process and run, as a
+ratio of medians, because these machines are shared and absolute times wander:
+
+- DOB controller step (pure-Python scalar code, what the services run) against a plain NumPy
+  implementation of the same step (``numpy_dob_step`` below, checked to give the same
+  command), both fed the same recorded inputs;
+- a 120 s closed-loop run at 1 kHz physics: wall time and real-time factor (simulated seconds
+  per wall second, target >= 100).
+
+Writes ``bench/results/core.json`` (not committed) and prints a table.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from wmr.controllers.dob import DobLaw, DobParams
+from wmr.sim import ExperimentConfig, simulate
+from wmr.types import Pose, RefSample
+
+
+def recorded_inputs(n: int) -> list[tuple[float, Pose, RefSample]]:
+    """(t, measured pose, reference) of a realistic 100 Hz circle run, ``n`` steps."""
+    run = simulate(ExperimentConfig(disturbance="realistic", load_kg=5.0, duration=n / 100.0))
+    cols = [run.col(k) for k in ("t", "x", "y", "theta", "x_d", "y_d", "xd_dot", "yd_dot")]
+    out = []
+    for t, x, y, th, xd, yd, vx, vy in zip(*cols, strict=True):
+        out.append(
+            (
+                float(t),
+                Pose(float(x), float(y), float(th)),
+                RefSample(float(t), float(xd), float(yd), float(vx), float(vy), 0.0, 0.0),
+            )
+        )
+    return out
+
+
+class NumpyDob:
+    """The same DOB step as ``DobLaw`` (exact observer, reference delta band), written the
+    obvious way with NumPy arrays and ``np.linalg.solve``. Only for comparison."""
+
+    def __init__(self, p: DobParams) -> None:
+        self.p = p
+        self.lam = np.diag([p.lambda1, p.lambda2])
+        self.L = np.array([p.L1, p.L2])
+        self.prev: dict | None = None
+
+    def h(self, e1: float, e2: float) -> np.ndarray:
+        r, b = self.p.r, self.p.b
+        return np.array([[(e2 / b - 1) * r / 2, -(e2 / b + 1) * r / 2], [-e1 * r / (2 * b), e1 * r / (2 * b)]])
+
+    def step(self, t: float, pose: Pose, ref: RefSample) -> np.ndarray:
+        p = self.p
+        c, s = math.cos(pose.theta), math.sin(pose.theta)
+        T = np.array([[c, s], [-s, c]])
+        e = T @ np.array([ref.x - pose.x, ref.y - pose.y])
+        w = T @ np.array([ref.vx, ref.vy])
+        speed_ref = float(np.hypot(ref.vx, ref.vy))
+        if abs(e[0]) > p.delta:
+            e1u = e[0]
+        else:
+            soft = float(np.clip(w[0] / (0.5 * speed_ref + 1e-3), -1.0, 1.0))
+            if abs(soft) < 1e-3:
+                soft = math.copysign(1e-3, soft)
+            e1u = p.delta / soft
+        h_obs = self.h(e[0], e[1])
+        if self.prev is None:
+            dhat = np.zeros(2)
+        else:
+            q = self.prev
+            dt = t - q["t"]
+            m = (e - q["e"]) / dt - 0.5 * (q["w"] + w) - 0.5 * (q["hv"] + h_obs @ q["v"])
+            a = np.exp(-self.L * dt)
+            dhat = a * q["dhat"] + (1 - a) * m
+        u = self.lam @ e + w + dhat
+        v = np.linalg.solve(self.h(e1u, e[1]), -u)
+        if abs(e[0]) < p.delta:
+            yaw_ff = (ref.vx * ref.ay - ref.vy * ref.ax) / max(ref.vx**2 + ref.vy**2, 1e-6)
+            blend = 1 - abs(e[0]) / p.delta
+            yaw_add, speed_add = blend * yaw_ff, blend * e[1] * yaw_ff
+            v = v + np.array([speed_add + p.b * yaw_add, speed_add - p.b * yaw_add]) / p.r
+        peak = np.max(np.abs(v))
+        if peak > p.wheel_speed_limit:
+            v = v * (p.wheel_speed_limit / peak)
+        self.prev = {"t": t, "e": e, "w": w, "hv": h_obs @ v, "v": v, "dhat": dhat}
+        return v
+
+
+def time_calls(fn, inputs, repeats: int) -> list[float]:  # type: ignore[no-untyped-def]
+    """Per-call wall times in microseconds, ``repeats`` passes over ``inputs``."""
+    times = []
+    clock = time.perf_counter_ns
+    for _ in range(repeats):
+        for t, pose, ref in inputs:
+            t0 = clock()
+            fn(t, pose, ref)
+            times.append((clock() - t0) / 1000.0)
+    return times
+
+
+def pct(xs: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(xs), q))
+
+
+def main() -> int:
+    inputs = recorded_inputs(6000)
+    p = DobParams()
+
+    # Same command from both implementations, or the comparison means nothing.
+    law, state = DobLaw(p), DobLaw(p).initial_state()
+    ref_impl = NumpyDob(p)
+    worst = 0.0
+    for t, pose, ref in inputs:
+        state, cmd, _ = law.update(state, t, pose, ref)
+        v = ref_impl.step(t, pose, ref)
+        worst = max(worst, abs(cmd.right - v[0]), abs(cmd.left - v[1]))
+    if worst > 1e-9:
+        print(f"numpy reference disagrees with DobLaw by {worst:g} rad/s", file=sys.stderr)
+        return 1
+
+    def ours() -> object:
+        law = DobLaw(p)
+        box = [law.initial_state()]
+
+        def call(t: float, pose: Pose, ref: RefSample) -> None:
+            box[0], _, _ = law.update(box[0], t, pose, ref)
+
+        return call
+
+    def theirs() -> object:
+        impl = NumpyDob(p)
+        return impl.step
+
+    ours_us, numpy_us = [], []
+    for _ in range(3):  # interleave so both see the same machine load
+        ours_us += time_calls(ours(), inputs, 1)
+        numpy_us += time_calls(theirs(), inputs, 1)
+
+    rtf, walls = [], []
+    for _ in range(3):
+        run = simulate(ExperimentConfig(disturbance="realistic", load_kg=5.0, duration=120.0))
+        walls.append(run.wall_time_s)
+        rtf.append(120.0 / run.wall_time_s)
+
+    result = {
+        "controller_step_us": {"median": statistics.median(ours_us), "p99": pct(ours_us, 99), "samples": len(ours_us)},
+        "numpy_step_us": {"median": statistics.median(numpy_us), "p99": pct(numpy_us, 99), "samples": len(numpy_us)},
+        "numpy_over_ours_median": statistics.median(numpy_us) / statistics.median(ours_us),
+        "numpy_over_ours_p99": pct(numpy_us, 99) / pct(ours_us, 99),
+        "sim_120s_1khz": {
+            "wall_s_median": statistics.median(walls),
+            "real_time_factor_median": statistics.median(rtf),
+            "runs": len(rtf),
+        },
+        "commands_agree_to_rad_s": worst,
+    }
+    out = Path(__file__).parent / "results" / "core.json"
+    out.parent.mkdir(exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
+
+    c, n = result["controller_step_us"], result["numpy_step_us"]
+    print("core benchmark (medians; ratios measured in this run)")
+    print(f"  DOB step, scalar Python : median {c['median']:6.2f} us  p99 {c['p99']:6.2f} us  ({c['samples']} steps)")
+    print(f"  DOB step, plain NumPy   : median {n['median']:6.2f} us  p99 {n['p99']:6.2f} us")
+    ratio_med, ratio_p99 = result["numpy_over_ours_median"], result["numpy_over_ours_p99"]
+    print(f"  NumPy / ours            : {ratio_med:.1f}x at the median, {ratio_p99:.1f}x at p99")
+    s = result["sim_120s_1khz"]
+    wall, rtf = s["wall_s_median"], s["real_time_factor_median"]
+    print(f"  120 s run, 1 kHz physics, 100 Hz control: {wall:.2f} s wall, {rtf:.0f}x real time (target >= 100x)")
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

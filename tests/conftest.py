@@ -1,0 +1,81 @@
+"""Shared helpers for the tests that drive the ``wmr`` command line and read its output files."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+#: The files every finished run folder holds, and nothing else.
+RUN_FILES = {"config.json", "metrics.json", "timeseries.csv", "report.png"}
+
+
+def _no_constant(name: str) -> Any:
+    raise ValueError(f"non-standard JSON constant {name}")
+
+
+def strict_json(text: str) -> Any:
+    """``json.loads`` that rejects NaN, Infinity and -Infinity (not standard JSON)."""
+    return json.loads(text, parse_constant=_no_constant)
+
+
+def read_json(path: Path) -> Any:
+    return strict_json(path.read_text())
+
+
+def _default_sigint() -> None:
+    # A child inherits an *ignored* SIGINT (e.g. when the test run was started in the
+    # background); reset it so the child sees Ctrl-C the way a terminal user's run would.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def wmr_command(*args: str) -> list[str]:
+    """The console script, run with this interpreter (equivalent to ``.venv/bin/wmr``)."""
+    return [sys.executable, "-m", "wmr", *args]
+
+
+def popen_wmr(*args: str, cwd: Path) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        wmr_command(*args),
+        cwd=cwd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=_default_sigint,
+    )
+
+
+WmrRunner = Callable[..., subprocess.CompletedProcess[str]]
+
+
+@pytest.fixture
+def wmr(tmp_path: Path) -> WmrRunner:
+    """Run ``wmr ARGS`` in ``tmp_path`` (or ``cwd=``) and return the finished process."""
+
+    def run(*args: str, cwd: Path | None = None, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(wmr_command(*args), cwd=cwd or tmp_path, capture_output=True, text=True, timeout=timeout)
+
+    return run
+
+
+def leftovers(folder: Path) -> list[str]:
+    """Hidden half-written run folders (``.NAME.partial-PID``) in ``folder``."""
+    return sorted(p.name for p in folder.glob(".*partial*"))
+
+
+def assert_config_error(proc: subprocess.CompletedProcess[str], *needles: str) -> None:
+    """Exit status 2, nothing on stdout, and one stderr line naming the problem."""
+    assert proc.returncode == 2, (proc.returncode, proc.stderr)
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("wmr: error: "), lines[0]
+    assert "Traceback" not in proc.stderr
+    for needle in needles:
+        assert needle.lower() in lines[0].lower(), (needle, lines[0])
+    assert proc.stdout == ""
