@@ -25,6 +25,7 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python bench/bench_core.py
+	$(BIN)/python bench/bench_live.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -79,3 +79,47 @@ def assert_config_error(proc: subprocess.CompletedProcess[str], *needles: str) -
     for needle in needles:
         assert needle.lower() in lines[0].lower(), (needle, lines[0])
     assert proc.stdout == ""
+
+
+# --- zenoh on loopback ----------------------------------------------------------------------
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture
+def zenoh_router() -> Any:
+    """A real zenoh router on a fresh loopback port, multicast scouting off.
+
+    Yields its endpoint, e.g. ``tcp/127.0.0.1:40123``; closed after the test.
+    """
+    import zenoh
+
+    from services.runtime import ZenohSettings, zenoh_config
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = zenoh.open(zenoh_config(ZenohSettings(mode="router", connect=(), listen=(endpoint,))))
+    try:
+        yield endpoint
+    finally:
+        router.close()
+
+
+@pytest.fixture
+def zenoh_client(zenoh_router: str) -> Any:
+    """A plain zenoh client session connected to :func:`zenoh_router`."""
+    import zenoh
+
+    from services.runtime import ZenohSettings, zenoh_config
+
+    session = zenoh.open(zenoh_config(ZenohSettings(connect=(zenoh_router,))))
+    try:
+        yield session
+    finally:
+        session.close()

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -97,6 +98,10 @@ def cmd_experiment(a: argparse.Namespace) -> int:
     from wmr.experiment import json_ready, run_experiment
     from wmr.sim import resolve
 
+    if a.live:
+        from services.live_experiment import run_live
+
+        return run_live(a, config_from_args(a))
     rs = resolve(config_from_args(a))
     bar = None
     if not a.quiet:
@@ -172,6 +177,29 @@ def cmd_list(a: argparse.Namespace) -> int:
     return 0
 
 
+#: Commands that belong to service processes: ``wmr NAME ARGS`` runs ``MODULE.main(ARGS)``.
+DELEGATED: dict[str, tuple[str, str]] = {
+    "simulator": ("services.simulator.service", "run the real-time simulated robot (plant, motors, camera pose)"),
+    "controller": ("services.controller.service", "run the tracking controller service"),
+    "up": ("services.launcher", "start a zenoh router and the whole simulated stack"),
+    "status": ("services.status", "show which services are alive and what the robot is doing"),
+    "record": ("services.recorder", "record every key of a robot to an MCAP file"),
+    "replay": ("services.replay", "republish an MCAP recording"),
+}
+
+
+def cmd_keys(a: argparse.Namespace) -> int:
+    from wmr.keys import KEYS, markdown
+
+    if a.markdown:
+        print(markdown(), end="")
+        return 0
+    for k in KEYS:
+        schema = k.schema.__name__ if k.schema else "-"
+        print(f"{k.key(a.robot):34s} {k.kind:10s} {schema:16s} {k.writer}; {k.rate}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from wmr import __version__
 
@@ -194,6 +222,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-report", action="store_true", help="skip report.png")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    live = p.add_argument_group("live runs (through the running stack, in real time)")
+    live.add_argument("--live", action="store_true", help="run through the stack started by `wmr up` and record it")
+    live.add_argument("--robot", default=os.environ.get("WMR_ROBOT", "sim"), help="robot name (default sim)")
+    live.add_argument(
+        "--connect", default=os.environ.get("WMR_CONNECT", "tcp/127.0.0.1:7447"), help="zenoh router endpoint"
+    )
     p.set_defaults(func=cmd_experiment)
 
     c = sub.add_parser("campaign", help="run a matrix of experiments from a TOML file")
@@ -212,10 +246,30 @@ def build_parser() -> argparse.ArgumentParser:
 
     ls = sub.add_parser("list", help="list controllers, trajectories and disturbance profiles")
     ls.set_defaults(func=cmd_list)
+
+    k = sub.add_parser("keys", help="list every zenoh key, its writer, rate and message type")
+    k.add_argument("--robot", default="<robot>", help="robot name to fill in")
+    k.add_argument("--markdown", action="store_true", help="print docs/keys.md")
+    k.set_defaults(func=cmd_keys)
+
+    for name, (_, text) in DELEGATED.items():
+        sub.add_parser(name, help=text, add_help=False)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in DELEGATED:
+        import importlib
+
+        module = importlib.import_module(DELEGATED[argv[0]][0])
+        try:
+            return int(module.main(argv[1:]))
+        except ConfigError as exc:
+            print(f"wmr {argv[0]}: error: {exc}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            return 130
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
@@ -223,6 +277,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"wmr: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # e.g. `wmr keys | head`
+        return 0
     except KeyboardInterrupt:
         print("\nwmr: interrupted; finished results were kept, the unfinished run was discarded", file=sys.stderr)
         return 130

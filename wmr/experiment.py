@@ -7,11 +7,12 @@ results behind (and an existing folder is only replaced with ``force``).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
 import shutil
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +53,47 @@ def check_out_dir(out: Path, force: bool) -> None:
         raise ConfigError(f"--out {out}: folder exists and is not empty (use --force to replace it)")
 
 
+@contextlib.contextmanager
+def staged_dir(out: Path, force: bool) -> Iterator[Path]:
+    """A hidden sibling folder to write into; renamed to ``out`` only if the block succeeds.
+
+    Raises ConfigError first if ``out`` is occupied and ``force`` is not set.
+    """
+    check_out_dir(out, force)
+    out = Path(os.path.abspath(out))  # "." or "a/.." would otherwise have no usable name or parent
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        yield tmp
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def write_run_files(
+    folder: Path, config: dict[str, Any], run: RunResult, metrics: dict[str, Any], settle_s: float, title: str | None
+) -> None:
+    """config.json, metrics.json, timeseries.csv and (if ``title`` is not None) report.png."""
+    write_json(folder / "config.json", config)
+    write_json(folder / "metrics.json", metrics)
+    write_timeseries(folder / "timeseries.csv", run)
+    if title is not None:
+        from wmr.report import write_report
+
+        write_report(run, metrics, folder / "report.png", title, settle_s)
+
+
+def default_title(c: ExperimentConfig, live: bool = False) -> str:
+    return f"{c.trajectory} / {c.controller} / {c.disturbance} / {c.load_kg:g} kg / {c.control_hz:g} Hz" + (
+        " / live" if live else ""
+    )
+
+
 def run_experiment(
     cfg: ExperimentConfig | Resolved,
     out: Path,
@@ -67,33 +109,10 @@ def run_experiment(
     occupied ``out``.
     """
     rs = cfg if isinstance(cfg, Resolved) else resolve(cfg)
-    check_out_dir(out, force)
-    out = Path(os.path.abspath(out))  # "." or "a/.." would otherwise have no usable name or parent
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
-    try:
+    with staged_dir(out, force) as tmp:
         run = simulate(rs, progress)
         metrics = compute_metrics(run, rs.cfg.settle_s, rs.cfg.robot.wheel_speed_limit)
-        write_json(tmp / "config.json", rs.to_dict())
-        write_json(tmp / "metrics.json", metrics)
-        write_timeseries(tmp / "timeseries.csv", run)
-        if report:
-            from wmr.report import write_report
-
-            c = rs.cfg
-            write_report(
-                run,
-                metrics,
-                tmp / "report.png",
-                title or f"{c.trajectory} / {c.controller} / {c.disturbance} / {c.load_kg:g} kg / {c.control_hz:g} Hz",
-                c.settle_s,
-            )
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        write_run_files(
+            tmp, rs.to_dict(), run, metrics, rs.cfg.settle_s, (title or default_title(rs.cfg)) if report else None
+        )
     return metrics

@@ -1,0 +1,779 @@
+"""The tracking controller as a service: ``pose`` in, ``wheels/cmd`` out, over zenoh.
+
+A thin process around the core: the trajectory comes from :func:`wmr.trajectories.make_trajectory`,
+the control law from :func:`wmr.controllers.make_controller`, both unchanged. This module adds
+what a live loop needs and the offline simulation does not:
+
+- states ``idle``, ``running``, ``deadman`` (a run is active but there is no usable pose) and
+  ``estop`` (zero command until ``controller/clear``);
+- the run clock: ``t0`` is the wall-clock time of the start reply and each pose is controlled at
+  ``t_run = pose.stamp - t0`` (its capture time, not its arrival time);
+- a deadman: no valid pose for ``deadman_s`` (or a pose with ``marker_lost``) gives a zero
+  command; when poses return the law is reset, so its observer never integrates over the gap;
+- bumpless transfer: after a start, a resume, a gains change or a process restart the command
+  ramps linearly over ``ramp_s`` from the measured wheel speeds to the law's command;
+- persistence: the run is written atomically to ``state_file`` on every command, and a restarted
+  process resumes it with the same ``t0``.
+
+During a ramp the law is reset before every step, so it runs as its feedback and feed-forward
+part only (mode ``init``): a disturbance observer that was fed the law's command while the
+wheels got the blended one would see the difference as a disturbance and integrate it (wind-up),
+so at the end of the ramp the command would jump. The first step after the ramp sends the law's
+command in full and the observer starts from there.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import os
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from services.runtime import (
+    Node,
+    add_zenoh_args,
+    load_config_file,
+    now,
+    run_service,
+    zenoh_settings_from_args,
+)
+from wmr.controllers import CONTROLLERS, Controller, clamp_wheels, make_controller
+from wmr.errors import ConfigError, require_non_negative, require_positive
+from wmr.messages import (
+    CommandReply,
+    ControllerStatus,
+    Empty,
+    Pose,
+    Reference,
+    SetGains,
+    StartRequest,
+    WheelCommand,
+    WheelState,
+)
+from wmr.params import RobotParams
+from wmr.trajectories import TRAJECTORIES, Trajectory, Waypoints, make_trajectory
+from wmr.types import Pose as CorePose
+
+log = logging.getLogger("wmr.controller")
+
+ENV_PREFIX = "WMR_CONTROLLER_"
+DEADMAN_CHECK_HZ = 50.0  #: how often the deadman looks at the newest pose's age
+MAX_POSE_AHEAD_S = 1.0  #: a pose stamped further in the future than this is rejected (clock skew)
+WHEEL_STATE_MAX_AGE_S = 0.5  #: older wheel states count as "no measurement" (ramp from 0)
+STATE_VERSION = 1
+
+IDLE, RUNNING, DEADMAN, ESTOP = "idle", "running", "deadman", "estop"
+
+
+# --- configuration --------------------------------------------------------------------------
+
+
+def default_state_file(robot: str) -> Path:
+    """``$XDG_STATE_HOME/wmr/<robot>/controller.json`` (``~/.local/state`` if unset)."""
+    base = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
+    return Path(base) / "wmr" / robot / "controller.json"
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Settings of the controller service. From a TOML file, then env, then flags."""
+
+    deadman_s: float = 0.2  #: no valid pose for this long while running -> zero command, s
+    idle_hz: float = 10.0  #: rate of zero commands and status while not running, Hz
+    ramp_s: float = 0.5  #: bumpless-transfer ramp from the measured wheel speeds, s (0: none)
+    state_file: Path | None = None  #: where the run is persisted (None: not persisted)
+    resume: bool = True  #: resume a persisted active run at startup
+    r: float = RobotParams.r  #: wheel radius the law assumes, m
+    b: float = RobotParams.b  #: half track the law assumes, m
+    wheel_speed_limit: float = RobotParams.wheel_speed_limit  #: largest set-point, rad/s
+
+    def __post_init__(self) -> None:
+        require_positive("deadman_s", self.deadman_s)
+        require_positive("idle_hz", self.idle_hz)
+        require_non_negative("ramp_s", self.ramp_s)
+        RobotParams(r=self.r, b=self.b, wheel_speed_limit=self.wheel_speed_limit)  # validates them
+
+    @property
+    def robot(self) -> RobotParams:
+        """The core's robot parameters with this service's r, b and wheel-speed limit."""
+        return RobotParams(r=self.r, b=self.b, wheel_speed_limit=self.wheel_speed_limit)
+
+
+#: field -> (kind, command-line flag, help)
+CONFIG_FIELDS: dict[str, tuple[str, str, str]] = {
+    "deadman_s": ("positive", "--deadman-s", "zero command when no valid pose came for this long, s"),
+    "idle_hz": ("positive", "--idle-hz", "rate of zero commands and status while not running, Hz"),
+    "ramp_s": ("non-negative", "--ramp-s", "bumpless ramp from the measured wheel speeds, s (0 = off)"),
+    "state_file": ("path", "--state-file", "file the run is persisted to (empty = do not persist)"),
+    "resume": ("bool", "--resume", "resume a persisted active run at startup"),
+    "r": ("positive", "--wheel-radius", "wheel radius the control law assumes, m"),
+    "b": ("positive", "--half-track", "half the track width the control law assumes, m"),
+    "wheel_speed_limit": ("positive", "--wheel-speed-limit", "largest wheel-speed set-point, rad/s"),
+}
+
+
+def _env_name(field: str) -> str:
+    return ENV_PREFIX + field.upper()
+
+
+def _coerce(field: str, kind: str, raw: Any, source: str) -> Any:
+    name = f"{field} ({source})"
+    if kind == "bool":
+        if isinstance(raw, bool):
+            return raw
+        text = str(raw).strip().lower()
+        if text in ("1", "true", "yes", "on"):
+            return True
+        if text in ("0", "false", "no", "off"):
+            return False
+        raise ConfigError(f"{name} must be true or false, got {raw!r}")
+    if kind == "path":
+        if not isinstance(raw, (str, os.PathLike)):
+            raise ConfigError(f"{name} must be a file path, got {raw!r}")
+        text = os.fspath(raw).strip()
+        return Path(text).expanduser() if text else None
+    if isinstance(raw, bool):  # TOML true is not a number of seconds
+        raise ConfigError(f"{name} must be a number, got {raw!r}")
+    if kind == "positive":
+        return require_positive(name, raw)
+    return require_non_negative(name, raw)
+
+
+def config_from(args: argparse.Namespace | None, file_dict: Mapping[str, Any] | None = None) -> ControllerConfig:
+    """The config from a TOML file's dict (its ``[controller]`` table if it has one, else the
+    top level), then ``WMR_CONTROLLER_<FIELD>`` environment variables, then flags (attributes
+    of ``args`` named like the fields, None when not given). Raises ConfigError naming the
+    field and where the bad value came from."""
+    table: Mapping[str, Any] = file_dict or {}
+    if isinstance(table.get("controller"), Mapping):
+        table = table["controller"]
+    unknown = sorted(k for k in table if k not in CONFIG_FIELDS)
+    if unknown:
+        raise ConfigError(
+            f"controller config file: unknown key(s) {', '.join(map(repr, unknown))}; known: {', '.join(CONFIG_FIELDS)}"
+        )
+    robot = getattr(args, "robot", None) or os.environ.get("WMR_ROBOT", "sim")
+    values: dict[str, Any] = {"state_file": default_state_file(robot)}
+    for field, (kind, flag, _) in CONFIG_FIELDS.items():
+        if field in table:
+            values[field] = _coerce(field, kind, table[field], "config file")
+        env = os.environ.get(_env_name(field))
+        if env is not None:
+            values[field] = _coerce(field, kind, env, f"env {_env_name(field)}")
+        flag_value = getattr(args, field, None)
+        if flag_value is not None:
+            values[field] = _coerce(field, kind, flag_value, f"flag {flag}")
+    return ControllerConfig(**values)
+
+
+# --- persisted run --------------------------------------------------------------------------
+
+
+def write_state(path: Path, data: Mapping[str, Any]) -> None:
+    """Write ``data`` as JSON to ``path`` atomically (temporary file, fsync, rename)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "w", encoding="utf-8") as fh:
+            json.dump(data, fh, indent=2, allow_nan=False)
+            fh.write("\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+
+
+def read_state(path: Path) -> dict[str, Any] | None:
+    """The persisted state, or None if there is no file. Raises ValueError if it is corrupt."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        return None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"cannot read it: {exc}") from None
+    try:
+        data = json.loads(text, parse_constant=lambda c: _raise(f"non-standard constant {c}"))
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"not JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise ValueError("not a JSON object")
+    if data.get("version") != STATE_VERSION:
+        raise ValueError(f"version {data.get('version')!r}, expected {STATE_VERSION}")
+    if data.get("state") not in (IDLE, RUNNING, ESTOP):
+        raise ValueError(f"state {data.get('state')!r} is not idle, running or estop")
+    return data
+
+
+def _raise(msg: str) -> Any:
+    raise ValueError(msg)
+
+
+@dataclass
+class Run:
+    """The active run: what is tracked, by which law, since when."""
+
+    trajectory: Trajectory
+    controller: Controller
+    t0: float  #: wall-clock start, s since the epoch; t_run = pose.stamp - t0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"t0": self.t0, "trajectory": self.trajectory.params(), "controller": self.controller.params()}
+
+
+def build_run(data: Mapping[str, Any], robot: RobotParams) -> Run:
+    """A Run from its persisted form (``Run.to_dict``). Raises ConfigError / ValueError."""
+    t0 = data.get("t0")
+    if isinstance(t0, bool) or not isinstance(t0, (int, float)) or not math.isfinite(t0) or t0 < 0:
+        raise ValueError(f"t0 {t0!r} is not a time")
+    traj_p, ctrl_p = data.get("trajectory"), data.get("controller")
+    if not isinstance(traj_p, dict) or not isinstance(traj_p.get("name"), str):
+        raise ValueError("trajectory is not an object with a name")
+    if not isinstance(ctrl_p, dict) or not isinstance(ctrl_p.get("name"), str):
+        raise ValueError("controller is not an object with a name")
+    traj_p, ctrl_p = dict(traj_p), dict(ctrl_p)
+    traj = make_trajectory(traj_p.pop("name"), **traj_p)
+    ctrl = make_controller(ctrl_p.pop("name"), robot, ctrl_p)
+    return Run(traj, ctrl, float(t0))
+
+
+def trajectory_end(traj: Trajectory) -> float | None:
+    """Run time after which the trajectory has nothing more to track (None: never ends)."""
+    if isinstance(traj, Waypoints):
+        return traj.t[-1]
+    return None
+
+
+# --- the service ----------------------------------------------------------------------------
+
+
+@dataclass
+class Ramp:
+    """A linear blend from the measured wheel speeds to the law's command."""
+
+    why: str  #: "start", "resume", "gains", "restart"
+    start: tuple[float, float] | None = None  #: wheel speeds at the first ramped command
+    t_start: float = 0.0  #: wall time of the first ramped command
+
+
+def _f(x: float) -> float:
+    """``x`` if finite, else 0 (the wire carries no NaN)."""
+    return x if math.isfinite(x) else 0.0
+
+
+class ControllerService:
+    """The controller's state machine. Every method runs on the node's event loop."""
+
+    def __init__(self, node: Node, cfg: ControllerConfig, clock: Callable[[], float] = now) -> None:
+        self.node = node
+        self.cfg = cfg
+        self.clock = clock
+        self.state = IDLE
+        self.reason = "no run"
+        self.deadman_cause = ""  #: "no pose", "marker lost" or "step failed: ..."
+        self.run: Run | None = None
+        self.ramp: Ramp | None = None
+        self.running_since = 0.0  #: wall time the current running period began
+        self.newest_pose: Pose | None = None  #: newest pose accepted (marker lost or not)
+        self.newest_valid_stamp = -math.inf  #: capture time of the newest usable pose
+        self.wheels: WheelState | None = None
+        self.wheels_arrival = -math.inf  #: monotonic time the newest wheel state arrived
+        self.seq = {"cmd": 0, "status": 0}
+        self.steps = 0
+        self.step_errors = 0
+        self.next_idle = 0.0  #: monotonic deadline of the next idle publish
+        self._put_cmd: Callable[[Any], None] = lambda m: None
+        self._put_status: Callable[[Any], None] = lambda m: None
+        self._put_ref: Callable[[Any], None] = lambda m: None
+        self.restore()
+
+    # --- wiring -----------------------------------------------------------------------------
+
+    def declare(self) -> None:
+        """Publishers, then subscribers, then queryables (a reply means all are in place)."""
+        n = self.node
+        self._put_cmd = n.publisher("wheels/cmd")
+        self._put_status = n.publisher("controller/status")
+        self._put_ref = n.publisher("reference")
+        n.subscribe("wheels/state", WheelState, self._guard(self.on_wheels))
+        n.subscribe("pose", Pose, self._guard(self.on_pose))
+        n.queryable("controller/start", StartRequest, self._guard_query(self.on_start))
+        n.queryable("controller/stop", Empty, self._guard_query(self.on_stop))
+        n.queryable("controller/estop", Empty, self._guard_query(self.on_estop))
+        n.queryable("controller/clear", Empty, self._guard_query(self.on_clear))
+        n.queryable("controller/gains", SetGains, self._guard_query(self.on_gains))
+
+    def _guard(self, fn: Callable[[Any], None]) -> Callable[[Any], None]:
+        def call(msg: Any) -> None:
+            try:
+                fn(msg)
+            except Exception:
+                log.exception("handling %s failed", type(msg).__name__)
+
+        return call
+
+    def _guard_query(self, fn: Callable[[Any], CommandReply]) -> Callable[[Any], CommandReply]:
+        def call(req: Any) -> CommandReply:
+            try:
+                return fn(req)
+            except ConfigError as exc:
+                return CommandReply(ok=False, error=str(exc))
+            except Exception as exc:
+                log.exception("%s failed", type(req).__name__)
+                return CommandReply(ok=False, error=f"internal error: {type(exc).__name__}: {exc}")
+
+        return call
+
+    # --- inputs -----------------------------------------------------------------------------
+
+    def on_wheels(self, ws: WheelState) -> None:
+        self.wheels = ws
+        self.wheels_arrival = time.monotonic()
+
+    def measured(self) -> tuple[float, float]:
+        """Newest measured wheel speeds (0, 0 if none arrived in the last 0.5 s)."""
+        ws = self.wheels
+        if ws is None or time.monotonic() - self.wheels_arrival > WHEEL_STATE_MAX_AGE_S:
+            return 0.0, 0.0
+        right, left, _ = clamp_wheels(ws.right, ws.left, self.cfg.wheel_speed_limit)
+        return right, left
+
+    def on_pose(self, p: Pose) -> None:
+        t = self.clock()
+        key = self.node.key("pose")
+        if not all(math.isfinite(v) for v in (p.stamp, p.x, p.y, p.theta)):
+            self.node.reject(key, "non-finite pose")
+            return
+        if p.stamp > t + MAX_POSE_AHEAD_S:
+            self.node.reject(key, f"pose stamped {p.stamp - t:.3f} s in the future (clock skew?)")
+            return
+        if self.newest_pose is not None and p.stamp <= self.newest_pose.stamp:
+            self.node.reject(key, f"pose stamp {p.stamp} not newer than {self.newest_pose.stamp}")
+            return
+        self.newest_pose = p
+        age = t - p.stamp
+        prev_valid = self.newest_valid_stamp
+        if not p.marker_lost and age <= self.cfg.deadman_s:
+            self.newest_valid_stamp = p.stamp
+        if self.run is None or self.state not in (RUNNING, DEADMAN):
+            return
+        if p.marker_lost:
+            self.enter_deadman("marker lost", t, pose_stamp=p.stamp)
+            return
+        if age > self.cfg.deadman_s:
+            return  # too old to act on; the deadman timer sees that no fresh pose comes
+        if self.state == DEADMAN:
+            self.resume(t, p.stamp - max(prev_valid, self.running_since))
+        self.step(p, t)
+
+    # --- control ----------------------------------------------------------------------------
+
+    def step(self, p: Pose, t: float) -> None:
+        run = self.run
+        assert run is not None
+        t_run = p.stamp - run.t0
+        try:
+            ref = run.trajectory.sample(t_run)
+            if self.ramp is not None:
+                run.controller.reset()  # feedback + feed-forward only while ramping (see module doc)
+            right, left = run.controller.step(t_run, CorePose(p.x, p.y, p.theta), ref)
+        except Exception as exc:  # the core does not raise on finite input; never let it kill the loop
+            self.step_errors += 1
+            if self.step_errors <= 5 or self.step_errors % 1000 == 0:
+                log.exception("control step failed (%d so far)", self.step_errors)
+            self.enter_deadman(f"step failed: {type(exc).__name__}: {exc}", t, pose_stamp=p.stamp)
+            return
+        st = run.controller.status
+        reason = "track"
+        ramp = self.ramp
+        if ramp is not None:
+            if ramp.start is None:
+                ramp.start, ramp.t_start = self.measured(), t
+            a = (t - ramp.t_start) / self.cfg.ramp_s if self.cfg.ramp_s > 0.0 else 1.0
+            if a >= 1.0:
+                self.ramp = None
+                log.info("ramp (%s) done", ramp.why)
+            else:
+                r0, l0 = ramp.start
+                right, left = r0 + a * (right - r0), l0 + a * (left - l0)
+                reason = "ramp"
+        right, left, _ = clamp_wheels(right, left, self.cfg.wheel_speed_limit)
+        self.steps += 1
+        self.publish_cmd(right, left, p.stamp, reason, t)
+        self.publish_status(
+            t,
+            t_run=t_run,
+            pose_stamp=p.stamp,
+            reason=f"ramp ({ramp.why})" if reason == "ramp" and ramp is not None else "tracking",
+            e1=st.e1,
+            e2=st.e2,
+            e1_used=st.e1_used,
+            dhat1=st.dhat1,
+            dhat2=st.dhat2,
+            saturated=st.saturated,
+            mode=st.mode,
+        )
+        self._put_ref(
+            Reference(
+                stamp=t,
+                t_run=_f(t_run),
+                x=_f(ref.x),
+                y=_f(ref.y),
+                vx=_f(ref.vx),
+                vy=_f(ref.vy),
+                ax=_f(ref.ax),
+                ay=_f(ref.ay),
+                trajectory=run.trajectory.name,
+            )
+        )
+
+    def begin_ramp(self, why: str) -> None:
+        self.ramp = Ramp(why) if self.cfg.ramp_s > 0.0 else None
+
+    def enter_deadman(self, cause: str, t: float, pose_stamp: float = 0.0) -> None:
+        changed = self.state != DEADMAN or self.deadman_cause != cause
+        self.state, self.deadman_cause, self.ramp = DEADMAN, cause, None
+        if changed:
+            log.warning("deadman: %s; wheels to zero", self.deadman_text(t))
+        self.publish_zero(t, "deadman", pose_stamp)
+
+    def deadman_text(self, t: float) -> str:
+        if self.deadman_cause == "no pose":
+            since = max(self.newest_valid_stamp, self.running_since)
+            return f"no pose for {max(t - since, 0.0) * 1000:.0f} ms"
+        return self.deadman_cause
+
+    def resume(self, t: float, gap_s: float) -> None:
+        assert self.run is not None
+        log.info("poses are back (%s, %.0f ms without a usable pose); resuming", self.deadman_cause, gap_s * 1000)
+        self.run.controller.reset()  # the observer must not integrate over the gap
+        self.state, self.deadman_cause, self.running_since = RUNNING, "", t
+        self.begin_ramp("resume")
+
+    def tick(self) -> None:
+        """Deadman check, and the idle-rate zero command and status while not running."""
+        t = self.clock()
+        if self.state == RUNNING:
+            since = max(self.newest_valid_stamp, self.running_since)
+            if t - since > self.cfg.deadman_s:
+                self.enter_deadman("no pose", t)
+                self.next_idle = time.monotonic() + 1.0 / self.cfg.idle_hz
+        elif self.state == DEADMAN and self.deadman_cause == "marker lost":
+            newest = self.newest_pose.stamp if self.newest_pose is not None else -math.inf
+            if t - newest > self.cfg.deadman_s:
+                self.deadman_cause = "no pose"
+        if self.state != RUNNING:
+            mono = time.monotonic()
+            if mono >= self.next_idle:
+                self.next_idle = max(self.next_idle + 1.0 / self.cfg.idle_hz, mono)
+                self.publish_zero(t, {IDLE: "stopped", ESTOP: "estop", DEADMAN: "deadman"}[self.state])
+
+    # --- outputs ----------------------------------------------------------------------------
+
+    def publish_cmd(self, right: float, left: float, pose_stamp: float, reason: str, t: float) -> None:
+        self._put_cmd(
+            WheelCommand(
+                stamp=t, seq=self.seq["cmd"], right=_f(right), left=_f(left), pose_stamp=pose_stamp, reason=reason
+            )
+        )
+        self.seq["cmd"] += 1
+
+    def publish_zero(self, t: float, reason: str, pose_stamp: float = 0.0) -> None:
+        self.publish_cmd(0.0, 0.0, pose_stamp, reason, t)
+        t_run = t - self.run.t0 if self.run is not None else 0.0
+        self.publish_status(t, t_run=t_run, pose_stamp=pose_stamp)
+
+    def publish_status(
+        self,
+        t: float,
+        *,
+        t_run: float = 0.0,
+        pose_stamp: float = 0.0,
+        reason: str | None = None,
+        e1: float = 0.0,
+        e2: float = 0.0,
+        e1_used: float = 0.0,
+        dhat1: float = 0.0,
+        dhat2: float = 0.0,
+        saturated: bool = False,
+        mode: str = "",
+    ) -> None:
+        run = self.run
+        if reason is None:
+            reason = self.deadman_text(t) if self.state == DEADMAN else self.reason
+        newest = self.newest_pose.stamp if self.newest_pose is not None else None
+        self._put_status(
+            ControllerStatus(
+                stamp=t,
+                seq=self.seq["status"],
+                state=self.state,
+                reason=reason,
+                controller=run.controller.name if run else "",
+                trajectory=run.trajectory.name if run else "",
+                t_run=_f(t_run),
+                pose_stamp=pose_stamp,
+                pose_age=_f(t - newest) if newest is not None else 0.0,
+                e1=_f(e1),
+                e2=_f(e2),
+                e1_used=_f(e1_used),
+                dhat1=_f(dhat1),
+                dhat2=_f(dhat2),
+                saturated=bool(saturated),
+                mode=mode,
+            )
+        )
+        self.seq["status"] += 1
+
+    # --- commands ---------------------------------------------------------------------------
+
+    def on_start(self, req: StartRequest) -> CommandReply:
+        if self.state == ESTOP:
+            return CommandReply(
+                ok=False, error="emergency stop is active: send controller/clear before controller/start"
+            )
+        try:
+            traj = make_trajectory(req.trajectory, **req.trajectory_params)
+        except ConfigError as exc:
+            return CommandReply(ok=False, error=str(exc))
+        except (TypeError, ValueError) as exc:
+            return CommandReply(ok=False, error=f"trajectory {req.trajectory!r}: bad parameters: {exc}")
+        try:
+            ctrl = make_controller(req.controller, self.cfg.robot, req.controller_params)
+        except ConfigError as exc:
+            return CommandReply(ok=False, error=str(exc))
+        except (TypeError, ValueError) as exc:
+            return CommandReply(ok=False, error=f"controller {req.controller!r}: bad parameters: {exc}")
+        t0 = self.clock()
+        self.run = Run(traj, ctrl, t0)
+        self.state, self.reason, self.deadman_cause, self.running_since = RUNNING, "tracking", "", t0
+        self.begin_ramp("start")
+        log.info("started %s with %s, t0 = %.3f", traj.name, ctrl.name, t0)
+        detail = {"state": self.state, "t_run": 0.0, "ramp_s": self.cfg.ramp_s, **self.run.to_dict()}
+        return CommandReply(ok=True, detail=self.persist(detail))
+
+    def on_stop(self, req: Empty) -> CommandReply:
+        t = self.clock()
+        if self.run is not None:
+            log.info("run stopped")
+        self.run, self.ramp = None, None
+        if self.state != ESTOP:
+            self.state, self.reason = IDLE, "stopped by controller/stop"
+        self.publish_zero(t, "estop" if self.state == ESTOP else "stopped")
+        return CommandReply(ok=True, detail=self.persist({"state": self.state}))
+
+    def on_estop(self, req: Empty) -> CommandReply:
+        t = self.clock()
+        log.warning("emergency stop")
+        self.run, self.ramp = None, None
+        self.state, self.reason = ESTOP, "emergency stop (controller/estop); send controller/clear"
+        self.publish_zero(t, "estop")
+        return CommandReply(ok=True, detail=self.persist({"state": self.state}))
+
+    def on_clear(self, req: Empty) -> CommandReply:
+        if self.state != ESTOP:
+            return CommandReply(ok=True, detail={"state": self.state, "note": "no emergency stop was active"})
+        log.info("emergency stop cleared")
+        self.state, self.reason = IDLE, "emergency stop cleared"
+        self.publish_zero(self.clock(), "stopped")
+        return CommandReply(ok=True, detail=self.persist({"state": self.state}))
+
+    def on_gains(self, req: SetGains) -> CommandReply:
+        run = self.run
+        if run is None:
+            return CommandReply(
+                ok=False,
+                error=f"no run is active ({self.state}): start one with controller/start and its controller_params",
+            )
+        params = run.controller.params()
+        name = params.pop("name")
+        params.update(req.params)
+        try:
+            ctrl = make_controller(name, self.cfg.robot, params)
+        except (TypeError, ValueError) as exc:  # ConfigError is a ValueError
+            return CommandReply(ok=False, error=str(exc))
+        run.controller = ctrl
+        if self.state == RUNNING:
+            self.begin_ramp("gains")  # in deadman the resume ramps anyway
+        log.info("gains changed: %s", req.params)
+        detail = {"state": self.state, "changed": sorted(req.params), "controller": ctrl.params()}
+        return CommandReply(ok=True, detail=self.persist(detail))
+
+    # --- persistence ------------------------------------------------------------------------
+
+    def persist(self, detail: dict[str, Any]) -> dict[str, Any]:
+        """Save the run; returns ``detail`` with ``state_file`` (and ``warning`` if saving failed)."""
+        path = self.cfg.state_file
+        if path is None:
+            return detail
+        data: dict[str, Any] = {
+            "version": STATE_VERSION,
+            "robot": self.node.robot,
+            "state": RUNNING if self.state == DEADMAN else self.state,
+            "saved": self.clock(),
+        }
+        if self.run is not None:
+            data.update(self.run.to_dict())
+        try:
+            write_state(path, data)
+        except (OSError, TypeError, ValueError) as exc:
+            log.error("cannot save the run to %s: %s", path, exc)
+            return {**detail, "state_file": str(path), "warning": f"run not saved to {path}: {exc}"}
+        return {**detail, "state_file": str(path)}
+
+    def restore(self) -> None:
+        """Take over the persisted state: an estop stays an estop, a run still in time resumes."""
+        path = self.cfg.state_file
+        if path is None:
+            return
+        try:
+            data = read_state(path)
+            if data is None:
+                return
+            if data.get("robot", self.node.robot) != self.node.robot:
+                raise ValueError(f"it is robot {data.get('robot')!r}'s, not {self.node.robot!r}'s")
+            if data["state"] == ESTOP:
+                self.state, self.reason = ESTOP, "emergency stop (persisted); send controller/clear"
+                log.warning("emergency stop persisted in %s is still active", path)
+                return
+            if data["state"] != RUNNING:
+                return
+            run = build_run(data, self.cfg.robot)
+        except (ValueError, TypeError, KeyError) as exc:  # ConfigError is a ValueError
+            log.warning("ignoring state file %s: %s", path, exc)
+            return
+        t = self.clock()
+        end = trajectory_end(run.trajectory)
+        if end is not None and t - run.t0 > end:
+            log.info("persisted run ended %.1f s ago; not resuming", t - run.t0 - end)
+            return
+        if not self.cfg.resume:
+            log.info("persisted run not resumed (resume is off)")
+            return
+        self.run = run
+        self.state, self.reason, self.running_since = RUNNING, "tracking", t
+        self.begin_ramp("restart")
+        log.info(
+            "controller: resuming %s with %s, t0 = %.3f (t_run = %.1f s)",
+            run.trajectory.name,
+            run.controller.name,
+            run.t0,
+            t - run.t0,
+        )
+
+    def shutdown(self) -> None:
+        """Leave the wheels at zero; the persisted run stays as it was (a restart resumes it)."""
+        with contextlib.suppress(Exception):
+            was = self.state
+            self.state, self.reason = IDLE, f"controller stopping (was {was})"
+            self.publish_zero(self.clock(), "stopped")
+
+
+async def controller(node: Node, cfg: ControllerConfig) -> None:
+    """Run the controller service on ``node`` until cancelled."""
+    svc = ControllerService(node, cfg)
+    svc.declare()
+    period = 1.0 / max(DEADMAN_CHECK_HZ, cfg.idle_hz)
+    try:
+        while True:
+            try:
+                svc.tick()
+            except Exception:
+                log.exception("tick failed")
+            await asyncio.sleep(period)
+    finally:
+        svc.shutdown()
+
+
+# --- command line ---------------------------------------------------------------------------
+
+EPILOG = f"""\
+settings come from --config FILE (TOML; top-level keys or a [controller] table), then
+environment variables {ENV_PREFIX}<KEY> (e.g. {ENV_PREFIX}DEADMAN_S=0.3), then the flags.
+
+keys: subscribes wmr/<robot>/pose and wheels/state; publishes wheels/cmd, controller/status and
+reference; answers controller/start, stop, estop, clear and gains (see `wmr keys`).
+
+controllers: {", ".join(CONTROLLERS)}; trajectories: {", ".join(TRAJECTORIES)}.
+
+example:
+  wmr controller --robot sim --connect tcp/127.0.0.1:7447 --deadman-s 0.3 --ramp-s 1
+"""
+
+
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Shows real defaults, not the None that means "not given"."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "%(default)" not in text and action.option_strings and action.default not in (None, argparse.SUPPRESS):
+            text += " (default %(default)s)"
+        return text
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="wmr controller",
+        description="The tracking controller: wheel-speed commands from poses, with deadman, ramps and e-stop.",
+        epilog=EPILOG,
+        formatter_class=_HelpFormatter,
+    )
+    add_zenoh_args(p)
+    p.add_argument("--config", metavar="FILE", help="TOML file with the controller settings below")
+    g = p.add_argument_group("controller settings (config key and env variable in brackets)")
+    defaults = ControllerConfig()
+    for field, (kind, flag, text) in CONFIG_FIELDS.items():
+        key = f"[{field}, {_env_name(field)}]"
+        if kind == "bool":
+            g.add_argument(
+                flag,
+                dest=field,
+                action=argparse.BooleanOptionalAction,
+                default=None,
+                help=f"{text} (default {'yes' if defaults.resume else 'no'}) {key}",
+            )
+        elif kind == "path":
+            g.add_argument(
+                flag,
+                dest=field,
+                metavar="FILE",
+                help=f"{text} (default $XDG_STATE_HOME/wmr/<robot>/controller.json, "
+                f"$XDG_STATE_HOME defaulting to ~/.local/state) {key}",
+            )
+        else:
+            g.add_argument(flag, dest=field, metavar="X", help=f"{text} (default {getattr(defaults, field)}) {key}")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``wmr controller``: parse the flags and run the service until SIGINT/SIGTERM."""
+    a = build_parser().parse_args(argv)
+    if not isinstance(logging.getLevelName(str(a.log_level).upper()), int):
+        raise ConfigError(f"--log-level must be DEBUG, INFO, WARNING or ERROR, got {a.log_level!r}")
+    settings = zenoh_settings_from_args(a)
+    cfg = config_from(a, load_config_file(a.config))
+
+    async def body(node: Node) -> None:
+        await controller(node, cfg)
+
+    return run_service("controller", a.robot, settings, body, a.log_level)
+
+
+__all__ = [
+    "CONFIG_FIELDS",
+    "ControllerConfig",
+    "ControllerService",
+    "build_parser",
+    "config_from",
+    "controller",
+    "default_state_file",
+    "main",
+]

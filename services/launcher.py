@@ -1,0 +1,224 @@
+"""``wmr up``: a zenoh router and every service of the simulated stack, supervised.
+
+Starts the router in this process (zenoh's standard port on loopback by default, so any zenoh
+client can join), then each service as a child process connected to it. Shows one status line
+per service from its liveliness token, restarts a service that exits (with back-off), and on
+Ctrl-C stops the children (SIGTERM, then SIGKILL after a grace period) before the router.
+Each child's output goes to ``<log-dir>/<service>.log``; a crash prints the log's last lines.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO
+
+import zenoh
+
+from services.runtime import DEFAULT_ROUTER, ZenohSettings, zenoh_config
+from wmr import keys
+from wmr.errors import ConfigError
+
+#: The simulated stack, in start order. Later issues add vision, motor_bridge and dashboard.
+SIM_STACK: tuple[str, ...] = ("simulator", "controller")
+DASHBOARD_URL = "http://127.0.0.1:8080"
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    log_path: Path
+    proc: asyncio.subprocess.Process | None = None
+    started: float = 0.0
+    restarts: int = 0
+    backoff: float = 1.0
+    alive: bool = False  #: its liveliness token is present
+    last_exit: int | None = None
+    log: IO[bytes] | None = field(default=None, repr=False)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="wmr up",
+        description="Start a zenoh router and the simulated stack (simulator, controller); Ctrl-C stops all.",
+    )
+    p.add_argument("--robot", default=os.environ.get("WMR_ROBOT", "sim"), help="robot name (default sim)")
+    p.add_argument(
+        "--listen", default=DEFAULT_ROUTER, help=f"router endpoint (default {DEFAULT_ROUTER}; loopback only)"
+    )
+    p.add_argument("--services", default=",".join(SIM_STACK), help="comma-separated services to run")
+    p.add_argument("--log-dir", default="runs/logs", help="folder for each service's log (default runs/logs)")
+    p.add_argument("--config-dir", help="folder with <service>.toml config files passed to each service")
+    p.add_argument("--no-status", action="store_true", help="do not draw the status lines")
+    p.add_argument("--max-backoff", type=float, default=30.0, help="longest wait before a restart, s")
+    return p
+
+
+def open_router(endpoint: str) -> zenoh.Session:
+    try:
+        return zenoh.open(zenoh_config(ZenohSettings(mode="router", connect=(), listen=(endpoint,))))
+    except Exception as exc:  # zenoh reports bind failures as its own error type
+        raise ConfigError(
+            f"cannot start the zenoh router on {endpoint}: {exc}. Is another `wmr up` running? "
+            "Choose another port with --listen tcp/127.0.0.1:PORT"
+        ) from None
+
+
+class Supervisor:
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.args = args
+        self.robot = args.robot
+        self.endpoint = args.listen
+        self.stopping = False
+        log_dir = Path(args.log_dir)
+        log_dir.mkdir(parents=True, exist_ok=True)
+        names = [s.strip() for s in args.services.split(",") if s.strip()]
+        self.children: dict[str, Child] = {}
+        for name in names:
+            argv = [sys.executable, "-m", "wmr", name, "--robot", self.robot, "--connect", self.endpoint]
+            if args.config_dir and (Path(args.config_dir) / f"{name}.toml").exists():
+                argv += ["--config", str(Path(args.config_dir) / f"{name}.toml")]
+            self.children[name] = Child(name, argv, log_dir / f"{name}.log")
+        self.status_text = ""
+
+    async def start(self, c: Child) -> None:
+        c.log = open(c.log_path, "ab")  # noqa: SIM115 - kept open for the child's lifetime
+        c.log.write(f"\n--- {time.strftime('%Y-%m-%d %H:%M:%S')} starting: {' '.join(c.argv)}\n".encode())
+        c.log.flush()
+        c.proc = await asyncio.create_subprocess_exec(
+            *c.argv, stdin=asyncio.subprocess.DEVNULL, stdout=c.log, stderr=c.log, start_new_session=True
+        )
+        c.started = time.monotonic()
+
+    async def watch(self, c: Child) -> None:
+        """Keep ``c`` running: restart it with back-off whenever it exits."""
+        while not self.stopping:
+            await self.start(c)
+            assert c.proc is not None
+            code = await c.proc.wait()
+            c.last_exit = code
+            if c.log:
+                c.log.close()
+            if self.stopping:
+                return
+            ran = time.monotonic() - c.started
+            if ran > 60.0:
+                c.backoff = 1.0
+            self.say(f"{c.name} exited with status {code} after {ran:.1f} s; restarting in {c.backoff:.0f} s")
+            self.say(tail(c.log_path))
+            await asyncio.sleep(c.backoff)
+            c.backoff = min(c.backoff * 2.0, self.args.max_backoff)
+            c.restarts += 1
+
+    def say(self, text: str) -> None:
+        if text:
+            print(("\r\x1b[J" if self.draw else "") + text, flush=True)
+
+    @property
+    def draw(self) -> bool:
+        return not self.args.no_status and sys.stdout.isatty()
+
+    def status_lines(self) -> list[str]:
+        now = time.monotonic()
+        lines = []
+        for c in self.children.values():
+            running = c.proc is not None and c.proc.returncode is None
+            state = "alive" if c.alive else ("starting" if running else "down")
+            up = f"{now - c.started:6.0f} s" if running else "     - "
+            pid = c.proc.pid if running and c.proc else "-"
+            lines.append(f"  {c.name:12s} {state:9s} pid {pid!s:>7s}  up {up}  restarts {c.restarts}")
+        return lines
+
+    async def show_status(self) -> None:
+        last = ""
+        while not self.stopping:
+            lines = self.status_lines()
+            text = "\n".join(lines)
+            if self.draw:
+                sys.stdout.write("\x1b[J" + text + "\n" + f"\x1b[{len(lines)}A")
+                sys.stdout.flush()
+            elif text != last and not self.args.no_status:
+                print(text, flush=True)
+            last = text
+            await asyncio.sleep(0.5)
+
+    async def stop_all(self, grace: float = 5.0) -> None:
+        self.stopping = True
+        procs = [c.proc for c in self.children.values() if c.proc and c.proc.returncode is None]
+        for p in procs:
+            with contextlib.suppress(ProcessLookupError):
+                p.send_signal(signal.SIGTERM)
+        try:
+            await asyncio.wait_for(asyncio.gather(*(p.wait() for p in procs)), grace)
+        except TimeoutError:
+            for p in procs:
+                if p.returncode is None:
+                    with contextlib.suppress(ProcessLookupError):
+                        p.kill()
+            await asyncio.gather(*(p.wait() for p in procs))
+
+    async def run(self) -> int:
+        loop = asyncio.get_running_loop()
+        router = await asyncio.to_thread(open_router, self.endpoint)
+        stop = asyncio.Event()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+
+        def on_alive(sample: zenoh.Sample) -> None:  # zenoh thread: hand over only
+            name = str(sample.key_expr).rsplit("/", 1)[-1]
+            alive = sample.kind == zenoh.SampleKind.PUT
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(self.set_alive, name, alive)
+
+        sub = router.liveliness().declare_subscriber(keys.alive_key(self.robot, "*"), on_alive, history=True)
+        print(f"zenoh router on {self.endpoint}; robot {self.robot!r}; logs in {self.args.log_dir}/")
+        print(f"dashboard: {DASHBOARD_URL} (not part of the stack yet)")
+        print("`wmr status` shows the same from another terminal; Ctrl-C stops everything.")
+        tasks = [asyncio.ensure_future(self.watch(c)) for c in self.children.values()]
+        status = asyncio.ensure_future(self.show_status())
+        try:
+            await stop.wait()
+        finally:
+            self.say("stopping ...")
+            await self.stop_all()
+            for t in (*tasks, status):
+                t.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await t
+            sub.undeclare()
+            router.close()
+        print(json.dumps({c.name: c.last_exit for c in self.children.values()}), "exit codes; stopped.")
+        return 0
+
+    def set_alive(self, name: str, alive: bool) -> None:
+        c = self.children.get(name)
+        if c is not None:
+            c.alive = alive
+
+
+def tail(path: Path, lines: int = 8) -> str:
+    try:
+        text = path.read_text(errors="replace").splitlines()[-lines:]
+    except OSError:
+        return ""
+    return "\n".join(f"    | {line}" for line in text)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if not args.listen.startswith(("tcp/127.", "tcp/localhost", "tcp/[::1]")):
+        print(f"note: the router listens on {args.listen}, reachable from other machines", file=sys.stderr)
+    return asyncio.run(Supervisor(args).run())
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,249 @@
+"""``wmr experiment --live``: the offline experiment's flags, run through the running stack.
+
+In simulation it first sets the simulator's disturbance and payload and resets the robot to
+the run's initial pose; on hardware (no simulator alive) it says where to place the robot.
+It records every key to ``run.mcap`` in the output folder while the run lasts, then writes
+the same files as the offline command (config.json, metrics.json, timeseries.csv,
+report.png) from what was on the wire. Ctrl-C stops the run and still writes what was
+recorded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import bisect
+import math
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import msgspec
+import numpy as np
+import zenoh
+
+from services.runtime import ZenohSettings, query_sync, zenoh_config
+from wmr import keys
+from wmr.errors import ConfigError
+from wmr.experiment import default_title, staged_dir, write_run_files
+from wmr.messages import (
+    ControllerStatus,
+    Empty,
+    Message,
+    Pose,
+    Reference,
+    ResetPose,
+    SetDisturbance,
+    SetPayload,
+    SimTruth,
+    StartRequest,
+    WheelCommand,
+    WheelState,
+    decode,
+)
+from wmr.metrics import compute_metrics
+from wmr.model import slip_disturbance, tracking_error
+from wmr.sim import COLUMNS, ExperimentConfig, Resolved, RunResult, initial_pose, resolve
+from wmr.types import Pose as CorePose
+
+WATCHED: dict[str, type[Message]] = {
+    "pose": Pose,
+    "wheels/cmd": WheelCommand,
+    "wheels/state": WheelState,
+    "controller/status": ControllerStatus,
+    "reference": Reference,
+    "sim/truth": SimTruth,
+}
+
+
+class Collector:
+    """Keeps every valid message of the watched keys, in arrival order (thread-safe)."""
+
+    def __init__(self, session: zenoh.Session, robot: str) -> None:
+        self.lock = threading.Lock()
+        self.items: dict[str, list[Any]] = {k: [] for k in WATCHED}
+        self.subs = [self._sub(session, robot, k, t) for k, t in WATCHED.items()]
+
+    def _sub(self, session: zenoh.Session, robot: str, suffix: str, kind: type[Message]) -> Any:
+        bucket = self.items[suffix]
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                msg = decode(kind, sample.payload.to_bytes())
+            except (msgspec.DecodeError, msgspec.ValidationError):
+                return
+            with self.lock:
+                bucket.append(msg)
+
+        return session.declare_subscriber(keys.key(robot, suffix), on_sample)
+
+    def close(self) -> dict[str, list[Any]]:
+        for s in self.subs:
+            s.undeclare()
+        with self.lock:
+            return {k: list(v) for k, v in self.items.items()}
+
+
+def alive_services(session: zenoh.Session, robot: str) -> set[str]:
+    out = set()
+    for reply in session.liveliness().get(keys.alive_key(robot, "*"), timeout=1.0):
+        if reply.ok is not None:
+            out.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+    return out
+
+
+def ask(session: zenoh.Session, robot: str, suffix: str, req: Message) -> dict[str, Any]:
+    reply = query_sync(session, keys.key(robot, suffix), req, timeout=3.0)
+    if not reply.ok:
+        raise ConfigError(f"{keys.key(robot, suffix)} refused: {reply.error}")
+    return reply.detail
+
+
+def rows_from_wire(rs: Resolved, got: dict[str, list[Any]], t0: float) -> np.ndarray:
+    """One row per controller step (a status that answered a pose), columns :data:`COLUMNS`."""
+    r, b = rs.cfg.robot.r, rs.cfg.robot.b
+    poses = {p.stamp: p for p in got["pose"]}
+    cmds = {c.pose_stamp: c for c in got["wheels/cmd"] if c.pose_stamp}
+    truth = sorted(got["sim/truth"], key=lambda m: m.stamp)
+    truth_t = [m.stamp for m in truth]
+    states = sorted(got["wheels/state"], key=lambda m: m.stamp)
+    state_t = [m.stamp for m in states]
+    rows = []
+    for st in got["controller/status"]:
+        if st.state != "running" or st.pose_stamp not in poses or st.pose_stamp not in cmds:
+            continue
+        pose, cmd = poses[st.pose_stamp], cmds[st.pose_stamp]
+        t_run = st.pose_stamp - t0
+        ref = rs.trajectory.sample(t_run)
+        tr = _at(truth, truth_t, st.pose_stamp)
+        ws = _at(states, state_t, st.pose_stamp)
+        if tr is not None:
+            true_pose = CorePose(tr.x, tr.y, tr.theta)
+            gd_r, gd_l, eta = tr.gamma_dot_right, tr.gamma_dot_left, tr.eta_dot
+            w_r, w_l, payload = tr.right, tr.left, tr.payload_kg
+        else:  # hardware: no ground truth, the measured pose stands in for it
+            true_pose = CorePose(pose.x, pose.y, pose.theta)
+            gd_r = gd_l = eta = 0.0
+            w_r, w_l = (ws.right, ws.left) if ws else (0.0, 0.0)
+            payload = rs.cfg.load_kg
+        te1, te2, _, _ = tracking_error(true_pose, ref)
+        d1, d2 = slip_disturbance(te1, te2, gd_r, gd_l, eta, b)
+        speed = r * (w_r + w_l) / 2 + (gd_r + gd_l) / 2
+        yaw = r * (w_r - w_l) / (2 * b) + (gd_r - gd_l) / (2 * b)
+        hv1 = (te2 / b - 1) * r / 2 * cmd.right - (te2 / b + 1) * r / 2 * cmd.left
+        hv2 = -te1 * r / (2 * b) * cmd.right + te1 * r / (2 * b) * cmd.left
+        dl1 = yaw * te2 - speed - hv1
+        dl2 = -yaw * te1 - eta - hv2
+        limit = rs.cfg.robot.wheel_speed_limit
+        sat = st.saturated or max(abs(cmd.right), abs(cmd.left)) >= limit - 1e-9
+        u_r, u_l = (ws.voltage_right, ws.voltage_left) if ws else (0.0, 0.0)
+        rows.append(
+            (
+                t_run, pose.x, pose.y, pose.theta, ref.x, ref.y, ref.vx, ref.vy,
+                st.e1, st.e2, st.e1_used, cmd.right, cmd.left, w_r, w_l,
+                st.dhat1, st.dhat2, d1, d2, dl1, dl2,
+                true_pose.x, true_pose.y, true_pose.theta, math.hypot(te1, te2), u_r, u_l, float(sat), payload,
+            )
+        )  # fmt: skip
+    rows.sort(key=lambda row: row[0])
+    return np.array(rows, dtype=float).reshape(-1, len(COLUMNS))
+
+
+def _at(items: list[Any], stamps: list[float], t: float) -> Any:
+    """The newest item stamped at or before ``t`` (or the first one), None if there are none."""
+    if not items:
+        return None
+    i = bisect.bisect_right(stamps, t) - 1
+    return items[max(i, 0)]
+
+
+def run_live(a: argparse.Namespace, cfg: ExperimentConfig) -> int:
+    from tqdm import tqdm
+
+    from services.recorder import Recorder
+
+    rs = resolve(cfg)
+    robot = a.robot
+    out = Path(a.out)
+    try:
+        session = zenoh.open(zenoh_config(ZenohSettings(connect=(a.connect,))))
+    except Exception as exc:
+        raise ConfigError(f"cannot reach zenoh at {a.connect}: {exc}") from None
+    try:
+        alive = alive_services(session, robot)
+        if "controller" not in alive:
+            raise ConfigError(
+                f"no controller alive for robot {robot!r} at {a.connect} (alive: {sorted(alive) or 'none'}); "
+                "start the stack with `wmr up`"
+            )
+        pose0 = initial_pose(rs.trajectory, cfg.initial_offset)
+        simulated = "simulator" in alive
+        if simulated:
+            ask(session, robot, "sim/disturbance", SetDisturbance(profile=rs.profile.to_dict()))
+            ask(session, robot, "sim/payload", SetPayload(mass_kg=cfg.load_kg))
+            ask(session, robot, "sim/reset", ResetPose(x=pose0.x, y=pose0.y, theta=pose0.theta))
+        else:
+            print(
+                f"hardware: place the robot at x={pose0.x:.3f} m, y={pose0.y:.3f} m, theta={pose0.theta:.3f} rad",
+                file=sys.stderr,
+            )
+        if cfg.pose_noise_m or cfg.pose_noise_rad or cfg.pose_latency_s:
+            print("note: pose noise and latency are the simulator's settings in a live run", file=sys.stderr)
+        interrupted = False
+        with staged_dir(out, a.force) as tmp:
+            recorder = Recorder(tmp / "run.mcap", robot)
+            recorder.attach(session)
+            collector = Collector(session, robot)
+            time.sleep(0.2)  # let the subscriptions reach the router before the run starts
+            detail = ask(
+                session,
+                robot,
+                "controller/start",
+                StartRequest(
+                    trajectory=cfg.trajectory,
+                    trajectory_params=dict(cfg.trajectory_params),
+                    controller=cfg.controller,
+                    controller_params=dict(cfg.controller_params),
+                ),
+            )
+            t0 = float(detail.get("t0", time.time()))
+            try:
+                with tqdm(total=round(cfg.duration), unit="s", disable=a.quiet, file=sys.stderr, leave=False) as bar:
+                    while (elapsed := time.time() - t0) < cfg.duration:
+                        bar.n = min(round(elapsed), bar.total)
+                        bar.refresh()
+                        time.sleep(0.2)
+            except KeyboardInterrupt:
+                interrupted = True
+            ask(session, robot, "controller/stop", Empty())
+            time.sleep(0.1)
+            got = collector.close()
+            recorder.close()
+            data = rows_from_wire(rs, got, t0)
+            wall = max(time.time() - t0, 1e-9)
+            poses = len(got["pose"])
+            run = RunResult(data, wall, bool(np.isfinite(data[:, : COLUMNS.index("saturated")]).all()), {})
+            metrics = compute_metrics(run, cfg.settle_s, cfg.robot.wheel_speed_limit)
+            metrics["real_time_factor"] = metrics["sim_time_s"] / wall
+            metrics["interrupted"] = interrupted
+            metrics["pose_rate_hz"] = poses / wall
+            config = {
+                **rs.to_dict(),
+                "live": {"robot": robot, "connect": a.connect, "simulated": simulated, "t0": t0},
+            }
+            rate = metrics["pose_rate_hz"]
+            if abs(rate - cfg.control_hz) > 0.1 * cfg.control_hz:
+                print(f"note: poses came at {rate:.1f} Hz, not --control-hz {cfg.control_hz:g}", file=sys.stderr)
+            title = None if a.no_report else default_title(cfg, live=True)
+            write_run_files(tmp, config, run, metrics, cfg.settle_s, title)
+    finally:
+        session.close()
+    from wmr.cli import format_metrics
+
+    print(format_metrics(metrics))
+    print(f"wrote {out}/: config.json metrics.json timeseries.csv run.mcap" + ("" if a.no_report else " report.png"))
+    if interrupted:
+        print("wmr: interrupted; the run was stopped and what was recorded is kept", file=sys.stderr)
+        return 130
+    return 0 if metrics["finite"] else 1

@@ -1,0 +1,298 @@
+"""What every service process shares: zenoh configuration, the asyncio bridge for zenoh's
+callback threads, typed publish/subscribe/queryable helpers with bad-input counters, a
+liveliness token, and clean shutdown on SIGINT/SIGTERM.
+
+Zenoh calls our callbacks on its own threads. They never block and never call zenoh: they
+hand the sample to the event loop with ``call_soon_threadsafe`` and return.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import logging
+import os
+import signal
+import time
+from collections import Counter
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+import msgspec
+import zenoh
+
+from wmr import keys
+from wmr.errors import ConfigError
+from wmr.messages import CommandReply, Message, decode, encode
+
+log = logging.getLogger("wmr")
+
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+T = TypeVar("T", bound=Message)
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    """How a process joins the zenoh network. Filled from a file, then env, then flags."""
+
+    mode: str = "client"  #: "client" (to a router), "peer" or "router"
+    connect: tuple[str, ...] = (DEFAULT_ROUTER,)
+    listen: tuple[str, ...] = ()
+    multicast_scouting: bool = False  #: off by default: tests and labs must not find strangers
+    lease_ms: int = 1000  #: a dead process is noticed within about this time
+    config_file: str | None = None  #: a zenoh JSON5 config applied first
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("client", "peer", "router"):
+            raise ConfigError(f"zenoh mode must be client, peer or router, got {self.mode!r}")
+        if self.lease_ms < 100:
+            raise ConfigError(f"zenoh lease_ms must be >= 100, got {self.lease_ms}")
+        for e in (*self.connect, *self.listen):
+            if "/" not in e:
+                raise ConfigError(f"zenoh endpoint {e!r} must look like tcp/127.0.0.1:7447")
+
+
+def zenoh_config(s: ZenohSettings) -> zenoh.Config:
+    """A zenoh.Config from ``s``: the file (if any), then our settings on top."""
+    if s.config_file:
+        try:
+            cfg = zenoh.Config.from_file(s.config_file)
+        except Exception as exc:  # zenoh raises its own error type with the parser's message
+            raise ConfigError(f"zenoh config {s.config_file}: {exc}") from None
+    else:
+        cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(s.mode))
+    cfg.insert_json5("connect/endpoints", json.dumps(list(s.connect)))
+    cfg.insert_json5("listen/endpoints", json.dumps(list(s.listen)))
+    cfg.insert_json5("scouting/multicast/enabled", json.dumps(s.multicast_scouting))
+    cfg.insert_json5("transport/link/tx/lease", json.dumps(s.lease_ms))
+    cfg.insert_json5("transport/link/tx/keep_alive", json.dumps(4))
+    return cfg
+
+
+def add_zenoh_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--robot", default=os.environ.get("WMR_ROBOT", "sim"), help="robot name in the keys (env WMR_ROBOT)")
+    p.add_argument(
+        "--connect",
+        action="append",
+        help=f"zenoh endpoint to connect to, repeatable (env WMR_CONNECT, default {DEFAULT_ROUTER})",
+    )
+    p.add_argument("--listen", action="append", help="zenoh endpoint to listen on, repeatable")
+    p.add_argument("--mode", choices=("client", "peer", "router"), help="zenoh mode (default client)")
+    p.add_argument("--zenoh-config", help="zenoh JSON5 config file applied before the flags")
+    p.add_argument("--log-level", default=os.environ.get("WMR_LOG", "INFO"), help="DEBUG, INFO, WARNING")
+
+
+def zenoh_settings_from_args(a: argparse.Namespace) -> ZenohSettings:
+    env_connect = os.environ.get("WMR_CONNECT")
+    connect = tuple(a.connect) if a.connect else (tuple(env_connect.split(",")) if env_connect else (DEFAULT_ROUTER,))
+    return ZenohSettings(
+        mode=a.mode or "client",
+        connect=connect,
+        listen=tuple(a.listen or ()),
+        config_file=a.zenoh_config,
+    )
+
+
+def load_config_file(path: str | None) -> dict[str, Any]:
+    """A service's TOML config file as a dict (empty if no path)."""
+    if not path:
+        return {}
+    import tomllib
+
+    try:
+        return tomllib.loads(Path(path).read_text())
+    except OSError as exc:
+        raise ConfigError(f"config file {path}: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {path}: {exc}") from None
+
+
+@dataclass
+class Node:
+    """One service's zenoh session with typed helpers, owned by an asyncio loop."""
+
+    name: str
+    robot: str
+    session: zenoh.Session
+    loop: asyncio.AbstractEventLoop
+    rejected: Counter[str] = field(default_factory=Counter)  #: bad inputs per key
+    _keep: list[Any] = field(default_factory=list)
+
+    def key(self, suffix: str) -> str:
+        return keys.key(self.robot, suffix)
+
+    def publisher(self, suffix: str) -> Callable[[Message], None]:
+        """A function that publishes a message on ``suffix`` as JSON."""
+        pub = self.session.declare_publisher(
+            self.key(suffix), encoding=zenoh.Encoding.APPLICATION_JSON, congestion_control=zenoh.CongestionControl.DROP
+        )
+        self._keep.append(pub)
+
+        def put(msg: Message) -> None:
+            pub.put(encode(msg))
+
+        return put
+
+    def subscribe(self, suffix: str, kind: type[T], handler: Callable[[T], None]) -> None:
+        """Call ``handler`` on the event loop with each valid message on ``suffix``.
+
+        Invalid payloads (bad JSON, wrong schema, NaN) are counted in ``rejected`` and logged,
+        never passed on.
+        """
+        key = self.key(suffix)
+
+        def deliver(payload: bytes) -> None:
+            try:
+                msg = decode(kind, payload)
+            except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+                self.reject(key, str(exc))
+                return
+            handler(msg)
+
+        def on_sample(sample: zenoh.Sample) -> None:  # zenoh thread: hand over and return
+            self.hand_over(deliver, sample.payload.to_bytes())
+
+        self._keep.append(self.session.declare_subscriber(key, on_sample))
+
+    def queryable(
+        self, suffix: str, kind: type[T], handler: Callable[[T], CommandReply | Awaitable[CommandReply]]
+    ) -> None:
+        """Answer queries on ``suffix``: the payload is parsed as ``kind`` and ``handler``'s
+        CommandReply is sent back; a bad payload gets ok=false with the parser's reason."""
+        key = self.key(suffix)
+
+        async def answer(query: zenoh.Query, payload: bytes) -> None:
+            try:
+                req = decode(kind, payload or b"{}")
+            except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+                self.reject(key, str(exc))
+                reply = CommandReply(ok=False, error=f"bad {kind.__name__}: {exc}")
+            else:
+                try:
+                    out = handler(req)
+                    reply = await out if asyncio.iscoroutine(out) else out  # type: ignore[assignment]
+                except ConfigError as exc:
+                    reply = CommandReply(ok=False, error=str(exc))
+            query.reply(query.key_expr, encode(reply), encoding=zenoh.Encoding.APPLICATION_JSON)
+            query.drop()
+
+        def on_query(query: zenoh.Query) -> None:  # zenoh thread
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            self.hand_over(lambda: self.loop.create_task(answer(query, payload)))
+
+        self._keep.append(self.session.declare_queryable(key, on_query))
+
+    def hand_over(self, fn: Callable[..., Any], *args: Any) -> None:
+        """From a zenoh thread: run ``fn(*args)`` on the event loop (dropped once it closed)."""
+        with contextlib.suppress(RuntimeError):
+            self.loop.call_soon_threadsafe(fn, *args)
+
+    def reject(self, key: str, reason: str) -> None:
+        self.rejected[key] += 1
+        n = self.rejected[key]
+        if n <= 5 or n % 1000 == 0:  # log the first few and then every thousandth
+            log.warning("%s: rejected input on %s (%d so far): %s", self.name, key, n, reason)
+
+    def watch_liveliness(self, pattern: str, handler: Callable[[str, bool], None]) -> None:
+        """``handler(key, alive)`` on the loop for every token matching ``pattern`` (incl. existing)."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            alive = sample.kind == zenoh.SampleKind.PUT
+            self.hand_over(handler, str(sample.key_expr), alive)
+
+        self._keep.append(self.session.liveliness().declare_subscriber(pattern, on_sample, history=True))
+
+
+async def query(session: zenoh.Session, key: str, request: Message, timeout: float = 2.0) -> CommandReply:
+    """Send a command and wait for its CommandReply (in a thread: zenoh's get blocks)."""
+
+    def ask() -> CommandReply:
+        replies = session.get(key, payload=encode(request), timeout=timeout)
+        for r in replies:
+            if r.ok is not None:
+                return decode(CommandReply, r.ok.payload.to_bytes())
+            return _error_reply(r)
+        return CommandReply(ok=False, error=f"no answer on {key} within {timeout} s (is the service running?)")
+
+    return await asyncio.to_thread(ask)
+
+
+def _error_reply(r: zenoh.Reply) -> CommandReply:
+    err = r.err
+    text = err.payload.to_bytes().decode(errors="replace") if err is not None else "empty reply"
+    return CommandReply(ok=False, error=f"error reply: {text}")
+
+
+def query_sync(session: zenoh.Session, key: str, request: Message, timeout: float = 2.0) -> CommandReply:
+    """:func:`query` for plain (non-async) callers."""
+    for r in session.get(key, payload=encode(request), timeout=timeout):
+        if r.ok is not None:
+            return decode(CommandReply, r.ok.payload.to_bytes())
+        return _error_reply(r)
+    return CommandReply(ok=False, error=f"no answer on {key} within {timeout} s (is the service running?)")
+
+
+async def serve(
+    name: str,
+    robot: str,
+    settings: ZenohSettings,
+    body: Callable[[Node], Awaitable[None]],
+    stop: asyncio.Event | None = None,
+) -> None:
+    """Open a session, declare ``alive/<name>``, run ``body(node)`` until it returns or
+    ``stop`` is set, then cancel it, await it and close the session, in that order."""
+    loop = asyncio.get_running_loop()
+    session = await asyncio.to_thread(zenoh.open, zenoh_config(settings))
+    token = session.liveliness().declare_token(keys.alive_key(robot, name))
+    node = Node(name, robot, session, loop)
+    stop = stop or asyncio.Event()
+    task = asyncio.ensure_future(body(node))
+    waiter = asyncio.ensure_future(stop.wait())
+    try:
+        await asyncio.wait({task, waiter}, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        for t in (task, waiter):
+            t.cancel()
+        for t in (task, waiter):
+            with contextlib.suppress(asyncio.CancelledError):
+                await t
+        token.undeclare()
+        for entity in reversed(node._keep):
+            with contextlib.suppress(Exception):
+                entity.undeclare()
+        session.close()
+    if not task.cancelled() and task.exception() is not None:
+        raise task.exception()  # type: ignore[misc]
+
+
+def run_service(
+    name: str,
+    robot: str,
+    settings: ZenohSettings,
+    body: Callable[[Node], Awaitable[None]],
+    log_level: str = "INFO",
+) -> int:
+    """:func:`serve` as a process's main: SIGINT and SIGTERM stop it cleanly."""
+    logging.basicConfig(level=log_level.upper(), format=f"%(asctime)s {name} %(levelname)s %(message)s")
+
+    async def main() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+        await serve(name, robot, settings, body, stop)
+
+    log.info("starting %s for robot %r", name, robot)
+    asyncio.run(main())
+    log.info("%s stopped", name)
+    return 0
+
+
+def now() -> float:
+    """Wall-clock stamp, s since the epoch."""
+    return time.time()

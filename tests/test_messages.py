@@ -1,0 +1,112 @@
+"""The wire contract: every message round-trips as JSON, rejects what is not its schema, and the
+key table the code uses is the one the docs show."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import msgspec
+import pytest
+
+from wmr import messages as m
+from wmr.keys import KEYS, key, markdown
+
+ROOT = Path(__file__).resolve().parents[1]
+
+SAMPLES: dict[type[m.Message], m.Message] = {
+    m.Pose: m.Pose(stamp=1.7e9, seq=3, x=0.5, y=-0.25, theta=1.0, quality=0.9, source="sim-camera"),
+    m.WheelCommand: m.WheelCommand(stamp=1.7e9, seq=1, right=2.0, left=-1.5, pose_stamp=1.7e9 - 0.03, reason="track"),
+    m.WheelState: m.WheelState(stamp=1.7e9, right=1.9, left=1.4, angle_right=12.0, setpoint_right=2.0),
+    m.Reference: m.Reference(stamp=1.7e9, t_run=3.0, x=1.0, y=0.0, vx=0.0, vy=0.1, trajectory="circle"),
+    m.ControllerStatus: m.ControllerStatus(stamp=1.7e9, state="running", e1=0.01, e2=-0.002, dhat1=0.02),
+    m.SimTruth: m.SimTruth(stamp=1.7e9, t_sim=3.0, x=1.0, y=0.1, theta=0.2, right=1.0, left=1.1),
+    m.StartRequest: m.StartRequest(trajectory="eight", trajectory_params={"omega": 0.2}, controller="nodob"),
+    m.Empty: m.Empty(),
+    m.SetGains: m.SetGains(params={"lambda1": 3.0}),
+    m.SetPayload: m.SetPayload(mass_kg=5.0),
+    m.SetDisturbance: m.SetDisturbance(name="realistic"),
+    m.ResetPose: m.ResetPose(x=0.9, y=-0.1, theta=1.57),
+    m.CommandReply: m.CommandReply(ok=False, error="unknown controller 'x'", detail={"a": 1}),
+}
+
+
+def test_every_message_has_a_sample() -> None:
+    assert set(SAMPLES) == set(m.MESSAGES)
+
+
+@pytest.mark.parametrize("kind", m.MESSAGES, ids=lambda k: k.__name__)
+def test_round_trip_and_plain_json(kind: type[m.Message]) -> None:
+    msg = SAMPLES[kind]
+    data = m.encode(msg)
+    assert m.decode(kind, data) == msg
+    # Any JSON library reads it: plain objects with the field names.
+    obj = json.loads(data)
+    assert set(obj) == set(kind.__struct_fields__)
+
+
+@pytest.mark.parametrize("kind", m.MESSAGES, ids=lambda k: k.__name__)
+def test_schema_describes_every_field(kind: type[m.Message]) -> None:
+    s = m.schema(kind)
+    props = s["$defs"][kind.__name__].get("properties", {})
+    assert set(props) == set(kind.__struct_fields__)
+    assert s["$defs"][kind.__name__]["additionalProperties"] is False
+
+
+def test_units_are_in_the_schema() -> None:
+    props = m.schema(m.Pose)["$defs"]["Pose"]["properties"]
+    assert props["x"]["description"] == "m"
+    assert props["theta"]["description"] == "rad"
+    assert "epoch" in props["stamp"]["description"]
+    assert m.schema(m.WheelCommand)["$defs"]["WheelCommand"]["properties"]["right"]["description"] == "rad/s"
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [
+        b"{not json",
+        b'{"stamp": 1.0, "x": NaN}',
+        b'{"stamp": 1.0, "x": "1"}',
+        b'{"stamp": 1.0, "zz": 1}',
+        b'{"x": 1.0}',
+        b'{"stamp": -5}',
+        b'{"stamp": 1.0, "quality": 2}',
+        b"[]",
+        b"",
+    ],
+)
+def test_bad_payloads_are_rejected_with_a_reason(payload: bytes) -> None:
+    with pytest.raises((msgspec.DecodeError, msgspec.ValidationError)) as info:
+        m.decode(m.Pose, payload)
+    assert str(info.value)
+
+
+def test_non_finite_values_are_refused_at_the_sender() -> None:
+    with pytest.raises(ValueError, match=r"Pose\.x"):
+        m.encode(m.Pose(stamp=1.0, x=math.nan))
+    with pytest.raises(ValueError, match=r"WheelCommand\.right"):
+        m.encode(m.WheelCommand(stamp=1.0, right=math.inf))
+
+
+def test_key_table_is_consistent() -> None:
+    suffixes = [k.suffix for k in KEYS]
+    assert len(suffixes) == len(set(suffixes))
+    for k in KEYS:
+        assert k.kind in ("pub", "query", "liveliness")
+        assert k.schema is None or k.schema in m.MESSAGES
+    assert key("r1", "wheels/cmd") == "wmr/r1/wheels/cmd"
+
+
+def test_docs_keys_md_is_generated_from_the_code() -> None:
+    assert (ROOT / "docs" / "keys.md").read_text() == markdown(), "regenerate: wmr keys --markdown > docs/keys.md"
+
+
+def test_wmr_keys_prints_every_key() -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", "wmr", "keys", "--robot", "r1"], capture_output=True, text=True, check=True
+    ).stdout
+    for k in KEYS:
+        assert k.key("r1") in out

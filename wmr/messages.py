@@ -1,0 +1,219 @@
+"""Every message on the wire, once, typed, with units (JSON on the wire, so any zenoh client in
+any language can read it). :func:`encode` / :func:`decode` are the only way in and out.
+
+Times called ``stamp`` are wall-clock seconds since the Unix epoch (``time.time()``) taken
+where the fact happened: a pose is stamped at camera capture, a command when it was computed.
+Run times (``t_run``) are seconds since the current run started.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any, TypeVar
+
+import msgspec
+from msgspec import Meta
+
+Stamp = Annotated[float, Meta(ge=0, description="wall-clock time, s since the Unix epoch")]
+Metres = Annotated[float, Meta(description="m")]
+Radians = Annotated[float, Meta(description="rad")]
+RadPerS = Annotated[float, Meta(description="rad/s")]
+MPerS = Annotated[float, Meta(description="m/s")]
+MPerS2 = Annotated[float, Meta(description="m/s^2")]
+Volts = Annotated[float, Meta(description="V")]
+Kg = Annotated[float, Meta(ge=0, description="kg")]
+Seconds = Annotated[float, Meta(description="s")]
+
+
+class Message(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """Base of every wire message: unknown fields are rejected, all fields are required
+    unless they have a default."""
+
+
+class Pose(Message, frozen=True):
+    """Pose of the axle midpoint M in the world (floor) frame, as measured."""
+
+    stamp: Stamp  #: capture time of the frame the pose comes from
+    seq: int = 0
+    x: Metres = 0.0
+    y: Metres = 0.0
+    theta: Radians = 0.0  #: heading of the robot's forward axis from world x
+    marker_lost: bool = False  #: true: no marker in this frame; x, y, theta are not valid
+    quality: Annotated[float, Meta(ge=0, le=1)] = 1.0  #: 1 = best
+    source: str = ""  #: who measured it: "sim-camera", "vision", ...
+
+
+class WheelCommand(Message, frozen=True):
+    """Wheel-speed set-points for the inner loop."""
+
+    stamp: Stamp  #: when it was computed
+    seq: int = 0
+    right: RadPerS = 0.0
+    left: RadPerS = 0.0
+    pose_stamp: Stamp = 0.0  #: capture time of the pose it answers (0 if none)
+    reason: str = "track"  #: "track", "stopped", "estop", "deadman", "ramp"
+
+
+class WheelState(Message, frozen=True):
+    """What the wheels are doing, as the encoders and the motor driver see it."""
+
+    stamp: Stamp
+    seq: int = 0
+    right: RadPerS = 0.0  #: measured speed
+    left: RadPerS = 0.0
+    angle_right: Radians = 0.0  #: accumulated wheel angle (encoder)
+    angle_left: Radians = 0.0
+    setpoint_right: RadPerS = 0.0  #: set-point the inner loop is following
+    setpoint_left: RadPerS = 0.0
+    voltage_right: Volts = 0.0
+    voltage_left: Volts = 0.0
+    command_source: str = "none"  #: "command", "timeout" (zeroed), "estop", "none"
+
+
+class Reference(Message, frozen=True):
+    """The desired point D at run time ``t_run`` (published with each controller step)."""
+
+    stamp: Stamp
+    t_run: Seconds
+    x: Metres
+    y: Metres
+    vx: MPerS
+    vy: MPerS
+    ax: MPerS2 = 0.0
+    ay: MPerS2 = 0.0
+    trajectory: str = ""
+
+
+class ControllerStatus(Message, frozen=True):
+    """The controller's state after each step (and at 10 Hz while idle)."""
+
+    stamp: Stamp
+    seq: int = 0
+    state: str = "idle"  #: "idle", "running", "estop", "deadman"
+    reason: str = ""  #: why the state is what it is (human readable)
+    controller: str = ""
+    trajectory: str = ""
+    t_run: Seconds = 0.0
+    pose_stamp: Stamp = 0.0
+    pose_age: Seconds = 0.0  #: age of the newest pose when this status was made
+    e1: Metres = 0.0
+    e2: Metres = 0.0
+    e1_used: Metres = 0.0
+    dhat1: MPerS = 0.0
+    dhat2: MPerS = 0.0
+    saturated: bool = False
+    mode: str = ""  #: the control law's own mode: "track", "init", "hold", "invalid-input"
+
+
+class SimTruth(Message, frozen=True):
+    """Ground truth from the simulator (a real robot has none)."""
+
+    stamp: Stamp
+    t_sim: Seconds  #: simulated time since the last reset
+    x: Metres
+    y: Metres
+    theta: Radians
+    right: RadPerS
+    left: RadPerS
+    gamma_dot_right: MPerS = 0.0  #: longitudinal slip rates
+    gamma_dot_left: MPerS = 0.0
+    eta_dot: MPerS = 0.0  #: lateral slip rate
+    payload_kg: Kg = 0.0
+    disturbance: str = ""
+
+
+# --- commands (queryable payloads) and their replies -----------------------------------------
+
+
+class StartRequest(Message, frozen=True):
+    """Start a run: the trajectory starts now (t_run = 0 at the reply)."""
+
+    trajectory: str = "circle"
+    trajectory_params: dict[str, Any] = {}
+    controller: str = "dob"
+    controller_params: dict[str, Any] = {}
+
+
+class Empty(Message, frozen=True):
+    """No arguments."""
+
+
+class SetGains(Message, frozen=True):
+    """Change controller parameters; the law restarts with them (observer reset, command ramped)."""
+
+    params: dict[str, Any]
+
+
+class SetPayload(Message, frozen=True):
+    """Payload carried from now on (simulator only)."""
+
+    mass_kg: Kg
+
+
+class SetDisturbance(Message, frozen=True):
+    """Disturbance profile from now on: a built-in name, or a profile as data (simulator only)."""
+
+    name: str = ""
+    profile: dict[str, Any] | None = None
+
+
+class ResetPose(Message, frozen=True):
+    """Put the simulated robot at rest at this pose and restart simulated time (simulator only)."""
+
+    x: Metres = 0.0
+    y: Metres = 0.0
+    theta: Radians = 0.0
+
+
+class CommandReply(Message, frozen=True):
+    """Every queryable answers with this."""
+
+    ok: bool
+    error: str = ""  #: why the command was refused (empty if ok)
+    detail: dict[str, Any] = {}
+
+
+MESSAGES: tuple[type[Message], ...] = (
+    Pose,
+    WheelCommand,
+    WheelState,
+    Reference,
+    ControllerStatus,
+    SimTruth,
+    StartRequest,
+    Empty,
+    SetGains,
+    SetPayload,
+    SetDisturbance,
+    ResetPose,
+    CommandReply,
+)
+
+T = TypeVar("T", bound=Message)
+
+_encoder = msgspec.json.Encoder()
+_decoders: dict[type, msgspec.json.Decoder[Any]] = {}
+
+
+def encode(msg: Message) -> bytes:
+    """JSON bytes of ``msg``. Raises ValueError for a non-finite float (JSON has none)."""
+    # msgspec would write NaN as null, which the receiver then rejects; refuse at the source.
+    for name, value in zip(msg.__struct_fields__, msgspec.structs.astuple(msg), strict=True):
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"{type(msg).__name__}.{name} is {value}, not a finite number")
+    return _encoder.encode(msg)
+
+
+def decode(kind: type[T], data: bytes | bytearray | memoryview) -> T:
+    """Parse and validate; raises msgspec.ValidationError / DecodeError with a reason."""
+    dec = _decoders.get(kind)
+    if dec is None:
+        dec = _decoders[kind] = msgspec.json.Decoder(kind)
+    msg: T = dec.decode(data)
+    return msg
+
+
+def schema(kind: type[Message]) -> dict[str, Any]:
+    """JSON Schema of a message (for MCAP channels and docs)."""
+    s: dict[str, Any] = msgspec.json.schema(kind)
+    return s
