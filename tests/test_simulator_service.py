@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import itertools
 import logging
 import math
 import os
@@ -205,7 +206,7 @@ async def test_poses_at_camera_rate_stamped_at_capture(zenoh_router: str, zenoh_
     assert statistics.median(delays) < latency + 0.03, statistics.median(delays)
     seqs = [m.seq for _, m in got]
     assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
-    gaps = [b.stamp - a.stamp for (_, a), (_, b) in zip(got, got[1:], strict=False)]
+    gaps = [b.stamp - a.stamp for (_, a), (_, b) in itertools.pairwise(got)]
     assert all(abs(g - 1 / 30) < 0.002 for g in gaps), gaps  # capture instants on the physics grid
     assert {m.source for _, m in got} == {"sim-camera"}
     # at rest at the default start: the noise is what varies
@@ -408,3 +409,42 @@ async def test_real_time_and_cpu_as_a_process(zenoh_router: str, zenoh_client: A
     assert rc == 0, log_path.read_text()
     text = log_path.read_text()
     assert "Traceback" not in text and "simulator stopped" in text
+
+
+async def test_a_diverging_disturbance_is_contained(
+    zenoh_router: str, zenoh_client: Any, caplog: pytest.LogCaptureFixture
+) -> None:
+    truth = Inbox(zenoh_client, "sim/truth", SimTruth)
+    async with running(zenoh_router, zenoh_client):
+        crazy = {"lateral_slip": {"sines": [{"amplitude": 1e300, "omega": 1e10}]}}
+        reply = await query(zenoh_client, key("sim/disturbance"), SetDisturbance(name="crazy", profile=crazy))
+        assert not reply.ok and "non-finite" in reply.error, reply
+        drive = Driver(zenoh_client, 2.0, 2.0).start()
+        reply = await query(zenoh_client, key("sim/disturbance"), SetDisturbance(profile={"tau_d_right": 1e300}))
+        assert reply.ok, reply
+        t = time.time()
+        await asyncio.sleep(0.3)
+        await drive.stop()
+        recent = [m for _, m in truth.since(t)]
+    assert len(recent) >= 20  # the service lives on ...
+    assert all(math.isfinite(m.x) and math.isfinite(m.right) for m in recent)  # ... with a finite plant
+    assert any("diverged" in r.message for r in caplog.records if r.levelno == logging.ERROR)
+
+
+async def test_skips_ahead_after_a_stall(
+    zenoh_router: str, zenoh_client: Any, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A stall longer than 0.5 s (suspended machine) is skipped, not simulated in a burst."""
+    caplog.set_level(logging.WARNING)
+    truth = Inbox(zenoh_client, "sim/truth", SimTruth)
+    async with running(zenoh_router, zenoh_client):
+        await asyncio.sleep(0.2)
+        r0, m0 = truth.items[-1]
+        time.sleep(0.8)  # blocks the event loop, and so the service, like a suspend would
+        t = time.time()
+        await asyncio.sleep(0.5)
+        r1, m1 = truth.items[-1]
+        burst = [m for r, m in truth.since(t) if r < t + 0.1]
+    assert any("behind the wall clock" in r.message for r in caplog.records)
+    assert abs((m1.t_sim - m0.t_sim) - (r1 - r0 - 0.8)) < 0.05, (m1.t_sim - m0.t_sim, r1 - r0)
+    assert len(burst) <= 15  # ~10 per 0.1 s, not the 80 states the stall would have held

@@ -36,6 +36,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from services.runtime import (
     Node,
     add_zenoh_args,
@@ -44,7 +46,13 @@ from services.runtime import (
     zenoh_settings_from_args,
 )
 from wmr import keys
-from wmr.disturbances import BUILTIN_PROFILES, DisturbanceProfile, load_profile, profile_from_dict
+from wmr.disturbances import (
+    BUILTIN_PROFILES,
+    DisturbanceGrid,
+    DisturbanceProfile,
+    load_profile,
+    profile_from_dict,
+)
 from wmr.errors import ConfigError, require_finite, require_non_negative, require_positive
 from wmr.messages import (
     CommandReply,
@@ -217,7 +225,9 @@ def config_from(
         if name in file:
             values[name] = _table(name, kind, file[name])
     cfg = SimulatorConfig(**values)
-    load_profile(cfg.disturbance)  # an unknown name or a bad file fails here, not at run time
+    profile = load_profile(cfg.disturbance)  # an unknown name or a bad file fails here, not at run time
+    if not _grid_finite(_sample(profile, 0.0, 1.0 / cfg.physics_hz, round(GRID_S * cfg.physics_hz))):
+        raise ConfigError(f"disturbance {cfg.disturbance!r} gives non-finite values or rates")
     return cfg
 
 
@@ -294,6 +304,16 @@ def _finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
 
 
+def _sample(profile: DisturbanceProfile, t0: float, dt: float, n: int) -> DisturbanceGrid:
+    """``profile.grid`` without numpy's overflow warnings (non-finite samples are caught later)."""
+    with np.errstate(all="ignore"):
+        return profile.grid(t0, dt, n)
+
+
+def _grid_finite(grid: DisturbanceGrid) -> bool:
+    return all(math.isfinite(v) for column in grid for v in column)
+
+
 def _guarded(fn: Callable[[Any, Any], CommandReply]) -> Callable[[Any, Any], CommandReply]:
     """A queryable handler that answers ok=false instead of raising (ConfigError passes through
     to Node, which replies with its message)."""
@@ -363,11 +383,13 @@ class Simulator:
 
     def _refill_grid(self, start: int) -> None:
         self.grid_start = start
-        self.grid = self.profile.grid(start * self.dt, self.dt, self.grid_n)
+        self.grid = _sample(self.profile, start * self.dt, self.dt, self.grid_n)
 
     def _consts_for(self, total_kg: float) -> PlantConsts:
         c = self._consts.get(total_kg)
         if c is None:
+            if len(self._consts) >= 32:  # many sim/payload values: keep the cache small
+                self._consts.clear()
             c = self._consts[total_kg] = plant_consts(self.plant, total_kg - self.cfg.load_kg)
         return c
 
@@ -399,42 +421,45 @@ class Simulator:
             self.skipped_s += behind * dt
             target = self.state.step
         self._update_payload()
-        good = self.state
         while True:
-            while self.state.step >= self.next_pose_step:
-                self._capture(now, epoch)
             step = self.state.step
+            while step >= self.next_pose_step:
+                self._capture(now, epoch)
+            if step >= self.next_state_step:
+                self._publish_state(now, epoch)
             if step >= target:
                 break
-            end = min(target, self.next_pose_step, self.grid_start + self.grid_n)
-            self.state = advance(
-                self.state, self.sp_r, self.sp_l, step * dt, end - step, self.consts, self.profile,
-                self.grid, step - self.grid_start,
-            )  # fmt: skip
+            end = min(target, self.next_pose_step, self.next_state_step, self.grid_start + self.grid_n)
+            good = self.state
+            try:
+                self.state = advance(
+                    good, self.sp_r, self.sp_l, step * dt, end - step, self.consts, self.profile,
+                    self.grid, step - self.grid_start,
+                )  # fmt: skip
+            except (ValueError, OverflowError, ZeroDivisionError):  # math.cos(inf) and the like
+                self._diverged(good, end)
+            else:
+                if not _finite(*self.state[:11]):
+                    self._diverged(good, end)
             if self.state.step >= self.grid_start + self.grid_n:
                 self._refill_grid(self.state.step)
-        s = self.state
-        if not _finite(s.x, s.y, s.theta, s.w_r, s.w_l, s.phi_r, s.phi_l, s.int_r, s.int_l, s.u_r, s.u_l):
-            self.diverged += 1
-            log.error(
-                "the plant diverged (disturbance %r too strong?): the robot is stopped at its last "
-                "finite pose and the set-points are zeroed",
-                self.profile.name,
-            )
-            self.state = good._replace(w_r=0.0, w_l=0.0, int_r=0.0, int_l=0.0, u_r=0.0, u_l=0.0, step=s.step)
-            self.pending = deque(p for p in self.pending if _finite(p[1].x, p[1].y, p[1].theta))
-            self._zero("timeout")
         while self.pending and self.pending[0][0] <= now:
             self.put_pose(self.pending.popleft()[1])
-        if self.state.step >= self.next_state_step:
-            self._publish_state(now, epoch)
-            self.state_k += 1
-            self.next_state_step = round(self.state_k * self.hz / self.cfg.state_hz)
-            if self.next_state_step <= self.state.step:  # after a skip: no burst of old states
-                self.state_k = math.floor(self.state.step * self.cfg.state_hz / self.hz) + 1
-                self.next_state_step = round(self.state_k * self.hz / self.cfg.state_hz)
         if now - self._stats_at[0] >= STATS_EVERY_S:
             self._log_stats(now)
+
+    def _diverged(self, good: PlantState, step: int) -> None:
+        """The plant left the finite numbers: stop the robot where it last was."""
+        self.diverged += 1
+        if self.diverged <= 3 or self.diverged % 1000 == 0:
+            log.error(
+                "the plant diverged (%d times so far; disturbance %r too strong?): the robot is stopped "
+                "at its last finite pose and the set-points are zeroed",
+                self.diverged,
+                self.profile.name,
+            )
+        self.state = good._replace(w_r=0.0, w_l=0.0, int_r=0.0, int_l=0.0, u_r=0.0, u_l=0.0, step=step)
+        self._zero("timeout")
 
     def _stamp(self, step: int, now: float, epoch: float) -> float:
         """Wall-clock (epoch) time at which physics step ``step`` happened."""
@@ -464,6 +489,8 @@ class Simulator:
         stamp = self._stamp(s.step, now, epoch)
         t = s.step * self.dt
         self.state_seq += 1
+        self.state_k += 1
+        self.next_state_step = round(self.state_k * self.hz / self.cfg.state_hz)
         self.put_state(
             WheelState(
                 stamp=stamp, seq=self.state_seq, right=s.w_r, left=s.w_l, angle_right=s.phi_r, angle_left=s.phi_l,
@@ -571,8 +598,11 @@ class Simulator:
                 "or send the profile itself as data",
             )
         self.tick()
-        self.profile = profile
-        self._refill_grid(self.state.step)
+        step = self.state.step
+        grid = _sample(profile, step * self.dt, self.dt, self.grid_n)
+        if not _grid_finite(grid):
+            return CommandReply(ok=False, error=f"disturbance {profile.name!r} gives non-finite values or rates")
+        self.profile, self.grid_start, self.grid = profile, step, grid
         self._update_payload()
         log.info("disturbance %r from t_sim = %.3f s", profile.name, self.state.step * self.dt)
         return CommandReply(ok=True, detail={"disturbance": profile.name, "t_sim": self.state.step * self.dt})

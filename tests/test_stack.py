@@ -1,0 +1,228 @@
+"""The stack as processes: real `wmr simulator` / `wmr controller` / `wmr up` subprocesses on a
+loopback zenoh router, killed the way real processes die."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import msgspec
+import pytest
+import zenoh
+
+from services.runtime import ZenohSettings, query_sync, zenoh_config
+from wmr import keys
+from wmr.messages import ControllerStatus, StartRequest, WheelCommand, WheelState, decode
+
+from conftest import free_port
+
+ROBOT = "stack"
+
+
+def spawn(*args: str, log: Path) -> subprocess.Popen[bytes]:
+    with open(log, "ab") as out:  # the child keeps its own copy of the descriptor
+        return subprocess.Popen(
+            [sys.executable, "-m", "wmr", *args],
+            stdout=out,
+            stderr=out,
+            stdin=subprocess.DEVNULL,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+
+
+def stop(p: subprocess.Popen[bytes]) -> None:
+    if p.poll() is None:
+        p.terminate()
+        try:
+            p.wait(5)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def alive(session: zenoh.Session, service: str) -> bool:
+    return any(r.ok is not None for r in session.liveliness().get(keys.alive_key(ROBOT, service), timeout=0.5))
+
+
+def wait_until(cond: Any, timeout: float, what: str) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+class Tap:
+    """Keeps the newest messages of a few keys, with their arrival times."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.lock = threading.Lock()
+        self.states: list[tuple[float, WheelState]] = []
+        self.cmds: list[tuple[float, WheelCommand]] = []
+        self.status: list[tuple[float, ControllerStatus]] = []
+        self.subs = [
+            self._sub(session, "wheels/state", WheelState, self.states),
+            self._sub(session, "wheels/cmd", WheelCommand, self.cmds),
+            self._sub(session, "controller/status", ControllerStatus, self.status),
+        ]
+
+    def _sub(self, session: zenoh.Session, suffix: str, kind: type, bucket: list[Any]) -> Any:
+        def on(sample: zenoh.Sample) -> None:
+            try:
+                msg = decode(kind, sample.payload.to_bytes())
+            except (msgspec.DecodeError, msgspec.ValidationError):
+                return
+            with self.lock:
+                bucket.append((time.monotonic(), msg))
+
+        return session.declare_subscriber(keys.key(ROBOT, suffix), on)
+
+    def since(self, bucket: list[Any], t: float) -> list[Any]:
+        with self.lock:
+            return [m for (ta, m) in bucket if ta >= t]
+
+
+@pytest.fixture
+def stack(zenoh_router: str, zenoh_client: zenoh.Session, tmp_path: Path) -> Iterator[dict[str, Any]]:
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+    state_file = tmp_path / "controller.json"
+
+    def start(name: str) -> subprocess.Popen[bytes]:
+        extra = ["--state-file", str(state_file)] if name == "controller" else ["--disturbance", "realistic"]
+        procs[name] = spawn(name, "--robot", ROBOT, "--connect", zenoh_router, *extra, log=tmp_path / f"{name}.log")
+        wait_until(lambda: alive(zenoh_client, name), 20, f"{name} alive")
+        return procs[name]
+
+    start("simulator")
+    start("controller")
+    try:
+        yield {"start": start, "procs": procs, "endpoint": zenoh_router, "session": zenoh_client, "dir": tmp_path}
+    finally:
+        for p in procs.values():
+            stop(p)
+
+
+def start_run(session: zenoh.Session) -> float:
+    reply = query_sync(session, keys.key(ROBOT, "controller/start"), StartRequest(trajectory="circle"), timeout=5)
+    assert reply.ok, reply.error
+    return float(reply.detail["t0"])
+
+
+def test_kill_controller_zeroes_wheels_and_restart_resumes_without_jump(stack: dict[str, Any]) -> None:
+    session = stack["session"]
+    tap = Tap(session)
+    t0 = start_run(session)
+    time.sleep(3.0)
+    running = tap.since(tap.cmds, time.monotonic() - 0.5)
+    assert running and all(c.reason in ("track", "ramp") for c in running)
+    assert any(abs(c.right) > 0.5 for c in running), "the robot should be driving"
+
+    killed = time.monotonic()
+    stack["procs"]["controller"].send_signal(signal.SIGKILL)
+    stack["procs"]["controller"].wait()
+
+    def zeroed() -> bool:
+        return any(
+            s.setpoint_right == 0.0 and s.setpoint_left == 0.0 and s.command_source == "timeout"
+            for s in tap.since(tap.states, killed)
+        )
+
+    wait_until(zeroed, 2.0, "wheels zeroed after kill -9")
+    first_zero = min(
+        ta for (ta, s) in tap.states if ta >= killed and s.setpoint_right == 0.0 and s.command_source == "timeout"
+    )
+    assert first_zero - killed < 0.3, f"wheels zeroed {1000 * (first_zero - killed):.0f} ms after kill -9"
+
+    status = subprocess.run(
+        [sys.executable, "-m", "wmr", "status", "--robot", ROBOT, "--connect", stack["endpoint"]],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert status.returncode == 1
+    assert "controller" in status.stdout and "MISSING" in status.stdout
+    assert "timeout" in status.stdout  # the wheels' command source
+
+    # Restart: the same run resumes (same t0), and the command starts from the wheels' speeds.
+    time.sleep(1.0)
+    restarted = time.monotonic()
+    stack["start"]("controller")
+    wait_until(lambda: len(tap.since(tap.cmds, restarted)) > 40, 10, "commands after restart")
+    after = [c for c in tap.since(tap.cmds, restarted) if c.reason in ("track", "ramp")]
+    assert after, "tracking should resume"
+    st = [s for s in tap.since(tap.status, restarted) if s.state == "running"]
+    assert st and abs((st[-1].pose_stamp - st[-1].t_run) - t0) < 1e-3, "resumed with the same t0"
+    wheels = tap.since(tap.states, restarted - 0.2)
+    assert wheels
+    measured = max(abs(wheels[0].right), abs(wheels[0].left))
+    assert max(abs(after[0].right), abs(after[0].left)) < measured + 0.3, "first command must start near the wheels"
+    steps = [
+        max(abs(b.right - a.right), abs(b.left - a.left)) for a, b in zip(after, after[1:], strict=False)
+    ]
+    # The ramp removes the restart's discontinuity (5-10 rad/s without it); what remains is the
+    # observer's first steps on a robot that fell ~0.25 m behind while it stood: < 2.5 rad/s.
+    assert max(steps) < 2.5, f"command jumped by {max(steps):.2f} rad/s after the restart"
+
+
+def test_kill_simulator_trips_the_deadman(stack: dict[str, Any]) -> None:
+    session = stack["session"]
+    tap = Tap(session)
+    start_run(session)
+    time.sleep(1.5)
+    killed = time.monotonic()
+    stack["procs"]["simulator"].send_signal(signal.SIGKILL)
+    stack["procs"]["simulator"].wait()
+
+    def deadman() -> bool:
+        return any(c.reason == "deadman" and c.right == 0.0 and c.left == 0.0 for c in tap.since(tap.cmds, killed))
+
+    wait_until(deadman, 2.0, "deadman zero command")
+    first = min(ta for (ta, c) in tap.cmds if ta >= killed and c.reason == "deadman")
+    # deadman_s (200 ms) after the last pose, which is at most one camera period before the kill.
+    assert first - killed < 0.2 + 0.1, f"deadman after {1000 * (first - killed):.0f} ms"
+    assert any(s.state == "deadman" and "pose" in s.reason for s in tap.since(tap.status, killed))
+
+
+def test_wmr_up_starts_supervises_and_stops(tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    up = subprocess.Popen(
+        [sys.executable, "-m", "wmr", "up", "--robot", ROBOT, "--listen", endpoint, "--no-status",
+         "--log-dir", str(tmp_path / "logs")],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )  # fmt: skip
+    session = None
+    try:
+        time.sleep(1.0)
+        session = zenoh.open(zenoh_config(ZenohSettings(connect=(endpoint,))))
+        wait_until(lambda: alive(session, "simulator") and alive(session, "controller"), 30, "stack alive")
+        ok = subprocess.run(
+            [sys.executable, "-m", "wmr", "status", "--robot", ROBOT, "--connect", endpoint],
+            capture_output=True, text=True, timeout=30,
+        )  # fmt: skip
+        assert ok.returncode == 0, ok.stdout + ok.stderr
+
+        # A crashed service is restarted.
+        assert (tmp_path / "logs" / "controller.log").read_text().count("starting: ") == 1
+        victims = subprocess.run(["pgrep", "-f", f"wmr controller --robot {ROBOT}"], capture_output=True, text=True)
+        for p in victims.stdout.split():
+            os.kill(int(p), signal.SIGKILL)
+        wait_until(lambda: not alive(session, "controller"), 5, "controller gone")
+        wait_until(lambda: alive(session, "controller"), 15, "controller restarted")
+        assert (tmp_path / "logs" / "controller.log").read_text().count("starting: ") == 2
+    finally:
+        if session is not None:
+            session.close()
+        up.send_signal(signal.SIGINT)
+        out, _ = up.communicate(timeout=20)
+    assert up.returncode == 0, out
+    assert "stopped" in out
+    left = subprocess.run(["pgrep", "-f", f"--robot {ROBOT} --connect {endpoint}"], capture_output=True, text=True)
+    assert left.stdout.strip() == "", "children must be gone after Ctrl-C"
