@@ -14,9 +14,11 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
-# Until the live stack lands, `make run` reproduces the paper's experiments offline.
-run: paper
+# The simulated stack (zenoh router, simulator, controller) until Ctrl-C.
+run: $(STAMP)
+	$(BIN)/wmr up
 
+# The paper's simulation campaign, offline (about a minute).
 paper: $(STAMP)
 	$(BIN)/wmr campaign run experiments/paper.toml --out runs/paper --force
 

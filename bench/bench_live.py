@@ -141,7 +141,7 @@ def main() -> int:
     ctrl = subprocess.Popen(
         [sys.executable, "-m", "wmr", "controller", "--robot", ROBOT, "--connect", endpoint,
          "--state-file", str(Path(state) / "c.json"), "--deadman-s", "5"],
-        env=env, stdout=subprocess.DEVNULL,
+        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip
     try:
         wait_alive(client, "bench/alive/echo")

@@ -122,6 +122,7 @@ class Node:
     loop: asyncio.AbstractEventLoop
     rejected: Counter[str] = field(default_factory=Counter)  #: bad inputs per key
     _keep: list[Any] = field(default_factory=list)
+    _commands: set[str] = field(default_factory=set)
 
     def key(self, suffix: str) -> str:
         return keys.key(self.robot, suffix)
@@ -186,6 +187,26 @@ class Node:
             self.hand_over(lambda: self.loop.create_task(answer(query, payload)))
 
         self._keep.append(self.session.declare_queryable(key, on_query))
+        self._commands.add(key)
+
+    def refuse_unknown(self, group: str) -> None:
+        """Answer any query under ``<group>/`` that no queryable of this node serves with
+        ok=false naming the known commands (and count it), instead of leaving it unanswered."""
+        base = f"{keys.PREFIX}/{self.robot}/"
+        prefix = f"{base}{group}/"
+
+        def on_query(query: zenoh.Query) -> None:  # zenoh thread
+            key = str(query.key_expr)
+            if key in self._commands:
+                query.drop()  # the command's own queryable answers
+                return
+            known = sorted(k.removeprefix(base) for k in self._commands if k.startswith(prefix))
+            self.hand_over(self.reject, key, "unknown command")
+            reply = CommandReply(ok=False, error=f"unknown command {key!r}; known: {', '.join(known)}")
+            query.reply(query.key_expr, encode(reply), encoding=zenoh.Encoding.APPLICATION_JSON)
+            query.drop()
+
+        self._keep.append(self.session.declare_queryable(prefix + "**", on_query))
 
     def hand_over(self, fn: Callable[..., Any], *args: Any) -> None:
         """From a zenoh thread: run ``fn(*args)`` on the event loop (dropped once it closed)."""

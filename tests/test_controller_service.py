@@ -400,6 +400,7 @@ async def test_bad_start_and_gains_changes(
         await asyncio.sleep(0.8)
         same = await ask(zenoh_client, "controller/gains", SetGains(params={}))
         assert same.ok and same.detail["controller"]["lambda1"] == 3.0
+        await asyncio.sleep(1.0)  # let that change's ramp finish, even on a loaded machine
         await bot.stop()
     around = tracking(bot.cmds_after(t_gains - 0.5))
     first = next(i for i, c in enumerate(around) if c.reason == "ramp")  # a pose in flight may come first

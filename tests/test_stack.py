@@ -3,6 +3,7 @@ loopback zenoh router, killed the way real processes die."""
 
 from __future__ import annotations
 
+import itertools
 import os
 import signal
 import subprocess
@@ -16,12 +17,11 @@ from typing import Any
 import msgspec
 import pytest
 import zenoh
+from conftest import free_port
 
 from services.runtime import ZenohSettings, query_sync, zenoh_config
 from wmr import keys
 from wmr.messages import ControllerStatus, StartRequest, WheelCommand, WheelState, decode
-
-from conftest import free_port
 
 ROBOT = "stack"
 
@@ -164,9 +164,7 @@ def test_kill_controller_zeroes_wheels_and_restart_resumes_without_jump(stack: d
     assert wheels
     measured = max(abs(wheels[0].right), abs(wheels[0].left))
     assert max(abs(after[0].right), abs(after[0].left)) < measured + 0.3, "first command must start near the wheels"
-    steps = [
-        max(abs(b.right - a.right), abs(b.left - a.left)) for a, b in zip(after, after[1:], strict=False)
-    ]
+    steps = [max(abs(b.right - a.right), abs(b.left - a.left)) for a, b in itertools.pairwise(after)]
     # The ramp removes the restart's discontinuity (5-10 rad/s without it); what remains is the
     # observer's first steps on a robot that fell ~0.25 m behind while it stood: < 2.5 rad/s.
     assert max(steps) < 2.5, f"command jumped by {max(steps):.2f} rad/s after the restart"
@@ -226,3 +224,60 @@ def test_wmr_up_starts_supervises_and_stops(tmp_path: Path) -> None:
     assert "stopped" in out
     left = subprocess.run(["pgrep", "-f", f"--robot {ROBOT} --connect {endpoint}"], capture_output=True, text=True)
     assert left.stdout.strip() == "", "children must be gone after Ctrl-C"
+
+
+def test_live_experiment_writes_the_offline_files_plus_the_recording(stack: dict[str, Any]) -> None:
+    from services.recorder import read_mcap
+
+    out = stack["dir"] / "live"
+    done = subprocess.run(
+        [sys.executable, "-m", "wmr", "experiment", "--live", "--robot", ROBOT, "--connect", stack["endpoint"],
+         "--trajectory", "circle", "--disturbance", "realistic", "--duration", "8", "--settle", "5",
+         "--control-hz", "30", "--out", str(out), "-q"],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert {p.name for p in out.iterdir()} == {
+        "config.json",
+        "metrics.json",
+        "timeseries.csv",
+        "report.png",
+        "run.mcap",
+    }
+    import json
+
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["finite"] is True
+    assert 25 < metrics["pose_rate_hz"] < 35
+    assert metrics["steady_rms_error_m"] < 0.005  # converged from 14 cm within 5 s
+    rows = (out / "timeseries.csv").read_text().splitlines()
+    assert len(rows) > 30 * 6  # one row per controller step
+    topics = {topic for topic, _, _ in read_mcap(out / "run.mcap")}
+    for suffix in ("pose", "wheels/cmd", "wheels/state", "controller/status", "sim/truth"):
+        assert keys.key(ROBOT, suffix) in topics
+
+
+def test_live_experiment_without_a_stack_fails_cleanly(zenoh_router: str, tmp_path: Path) -> None:
+    out = tmp_path / "live"
+    done = subprocess.run(
+        [sys.executable, "-m", "wmr", "experiment", "--live", "--robot", "nobody", "--connect", zenoh_router,
+         "--duration", "5", "--out", str(out)],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert done.returncode == 2
+    assert "no controller alive" in done.stderr and "wmr up" in done.stderr
+    assert not out.exists()
+
+
+def test_unknown_commands_are_refused_by_name(stack: dict[str, Any]) -> None:
+    from wmr.messages import Empty
+
+    session = stack["session"]
+    for key, known in ((keys.key(ROBOT, "controller/start"), None), (f"wmr/{ROBOT}/controller/fly", "controller/start"),
+                       (f"wmr/{ROBOT}/sim/teleport", "sim/reset")):  # fmt: skip
+        reply = query_sync(session, key, StartRequest() if known is None else Empty(), timeout=3)
+        if known is None:
+            assert reply.ok, reply.error  # a real command still gets exactly its own answer
+        else:
+            assert not reply.ok
+            assert "unknown command" in reply.error and known in reply.error

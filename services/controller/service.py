@@ -68,6 +68,7 @@ ENV_PREFIX = "WMR_CONTROLLER_"
 DEADMAN_CHECK_HZ = 50.0  #: how often the deadman looks at the newest pose's age
 MAX_POSE_AHEAD_S = 1.0  #: a pose stamped further in the future than this is rejected (clock skew)
 WHEEL_STATE_MAX_AGE_S = 0.5  #: older wheel states count as "no measurement" (ramp from 0)
+WHEEL_STATE_WAIT_S = 0.3  #: after a (re)start, how long to wait for a first wheel state
 STATE_VERSION = 1
 
 IDLE, RUNNING, DEADMAN, ESTOP = "idle", "running", "deadman", "estop"
@@ -286,6 +287,7 @@ class ControllerService:
         self.newest_pose: Pose | None = None  #: newest pose accepted (marker lost or not)
         self.newest_valid_stamp = -math.inf  #: capture time of the newest usable pose
         self.wheels: WheelState | None = None
+        self.started = time.monotonic()  #: when this process's service began
         self.wheels_arrival = -math.inf  #: monotonic time the newest wheel state arrived
         self.seq = {"cmd": 0, "status": 0}
         self.steps = 0
@@ -311,6 +313,7 @@ class ControllerService:
         n.queryable("controller/estop", Empty, self._guard_query(self.on_estop))
         n.queryable("controller/clear", Empty, self._guard_query(self.on_clear))
         n.queryable("controller/gains", SetGains, self._guard_query(self.on_gains))
+        n.refuse_unknown("controller")
 
     def _guard(self, fn: Callable[[Any], None]) -> Callable[[Any], None]:
         def call(msg: Any) -> None:
@@ -338,6 +341,10 @@ class ControllerService:
     def on_wheels(self, ws: WheelState) -> None:
         self.wheels = ws
         self.wheels_arrival = time.monotonic()
+
+    def wheels_fresh(self) -> bool:
+        """Whether a wheel state arrived in the last WHEEL_STATE_MAX_AGE_S."""
+        return self.wheels is not None and time.monotonic() - self.wheels_arrival <= WHEEL_STATE_MAX_AGE_S
 
     def measured(self) -> tuple[float, float]:
         """Newest measured wheel speeds (0, 0 if none arrived in the last 0.5 s)."""
@@ -397,6 +404,11 @@ class ControllerService:
         ramp = self.ramp
         if ramp is not None:
             if ramp.start is None:
+                if not self.wheels_fresh() and time.monotonic() - self.started < WHEEL_STATE_WAIT_S:
+                    # Just (re)started: wait briefly for the wheels' speeds before the first
+                    # command, so the ramp starts where the wheels are (the motor driver keeps
+                    # its last set-point meanwhile).
+                    return
                 ramp.start, ramp.t_start = self.measured(), t
             a = (t - ramp.t_start) / self.cfg.ramp_s if self.cfg.ramp_s > 0.0 else 1.0
             if a >= 1.0:

@@ -616,6 +616,7 @@ class Simulator:
         n.queryable("sim/reset", ResetPose, self.on_reset)
         n.queryable("sim/payload", SetPayload, self.on_payload)
         n.queryable("sim/disturbance", SetDisturbance, self.on_disturbance)
+        n.refuse_unknown("sim")
         n.watch_liveliness(keys.alive_key(n.robot, self.cfg.controller_service), self.on_liveliness)
 
     async def run(self) -> None:
