@@ -1,0 +1,954 @@
+"""``wmr dashboard``: the viser web UI of a robot, over zenoh only.
+
+It is a zenoh service like the others (liveliness ``alive/dashboard``, clean shutdown on
+SIGINT/SIGTERM) that also runs a viser server. Zenoh samples are handed to the asyncio loop
+(:class:`services.runtime.Node`) and fed to a pure :class:`dashboard.state.DashboardState`; a
+render task draws that state into viser at a fixed rate (``--render-hz``, 15 by default),
+inside ``server.atomic()``, whatever the message rates. Every GUI element and scene node is
+the server's (not per client), so all browser tabs show the same state.
+
+Viser calls the GUI callbacks on its own threads. They never call zenoh: they read the
+widgets and hand a coroutine to the dashboard's loop (:meth:`Dashboard.submit`), which sends
+the query and records the reply; the next frame shows it.
+
+Commands: ``controller/start|stop|estop|clear|gains`` and ``sim/reset|payload|disturbance``;
+a refused command's error text is shown in the status box of every tab (and as a
+notification to the tab that sent it).
+
+A load test sets the simulator's payload and disturbance, puts the robot at the path's start,
+records every key to ``run.mcap`` (:class:`services.recorder.Recorder`), runs N loops and
+writes ``config.json``, ``metrics.json`` (with ``per_loop``), ``timeseries.csv`` and
+``report.png`` into ``<runs-dir>/<time>/``, each downloadable from the page.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import dataclasses
+import html
+import inspect
+import logging
+import math
+import os
+import tempfile
+import time
+from collections.abc import Callable, Coroutine
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dashboard.state import SERVICES, DashboardState, LoadTest, sample_path
+from services.runtime import Node, add_zenoh_args, query, run_service, zenoh_settings_from_args
+from wmr import keys
+from wmr.controllers import CONTROLLERS
+from wmr.disturbances import BUILTIN_PROFILES
+from wmr.errors import ConfigError
+from wmr.messages import (
+    CommandReply,
+    ControllerStatus,
+    Empty,
+    Message,
+    Pose,
+    Reference,
+    ResetPose,
+    SetDisturbance,
+    SetGains,
+    SetPayload,
+    SimTruth,
+    StartRequest,
+    WheelCommand,
+    WheelState,
+)
+from wmr.params import RobotParams
+from wmr.trajectories import TRAJECTORIES, Waypoints, make_trajectory
+
+log = logging.getLogger("wmr.dashboard")
+
+END_MARGIN_S = 0.25  #: a load test runs this much past its last loop, so that loop counts as whole
+INITIAL_OFFSET = (-0.1, -0.1, 0.0)  #: where a reset puts the robot relative to D at t = 0 (as offline)
+ROBOT_FIELDS = ("r", "b", "wheel_speed_limit")  #: controller parameters that are the robot's, not gains
+TRAJ_PARAMS: dict[str, dict[str, float]] = {
+    name: {
+        p.name: float(p.default)
+        for p in inspect.signature(cls.__init__).parameters.values()
+        if p.name != "self" and isinstance(p.default, (int, float)) and not isinstance(p.default, bool)
+    }
+    for name, cls in TRAJECTORIES.items()
+    if name != "waypoints"
+}
+
+
+def gain_fields(controller: str) -> dict[str, float]:
+    """The numeric gains of ``controller`` and their defaults (robot geometry left out)."""
+    params_cls, _, variant, _ = CONTROLLERS[controller]
+    out = {}
+    for f in dataclasses.fields(params_cls):
+        if f.name in ROBOT_FIELDS or f.name in variant or not isinstance(f.default, (int, float)):
+            continue
+        out[f.name] = float(f.default)
+    return out
+
+
+@dataclass(frozen=True)
+class DashboardConfig:
+    host: str = "127.0.0.1"
+    port: int = 8080
+    render_hz: float = 15.0  #: chart and status updates per second sent to the browsers
+    scene_hz: float = 4.0  #: 3D scene updates per second (each one is a WebGL render in every tab)
+    window_s: float = 20.0  #: initial chart window
+    chart_points: int = 240  #: points per chart series (the data are resampled to this)
+    trail_s: float = 20.0  #: length of the robot's trail in the scene
+    runs_dir: Path = Path("runs/dashboard")  #: where load tests write their folders
+
+    def __post_init__(self) -> None:
+        if not 1.0 <= self.render_hz <= 60.0:
+            raise ConfigError(f"--render-hz must be within 1..60, got {self.render_hz}")
+        if not 1 <= self.port <= 65535:
+            raise ConfigError(f"--port must be within 1..65535, got {self.port}")
+        if not 0.5 <= self.scene_hz <= 60.0:
+            raise ConfigError(f"--scene-hz must be within 0.5..60, got {self.scene_hz}")
+        if not 20 <= self.chart_points <= 5000:
+            raise ConfigError(f"--chart-points must be within 20..5000, got {self.chart_points}")
+
+
+@dataclass(frozen=True)
+class LoadTestRequest:
+    trajectory: str
+    trajectory_params: dict[str, Any]
+    controller: str
+    controller_params: dict[str, Any]
+    payload_kg: float
+    disturbance: str
+    loops: int
+
+
+# --- the zenoh side ---------------------------------------------------------------------------
+
+
+class Dashboard:
+    """Zenoh subscriptions into the state, and the commands (all on the node's loop)."""
+
+    def __init__(self, node: Node, cfg: DashboardConfig, robot: RobotParams | None = None) -> None:
+        self.node = node
+        self.cfg = cfg
+        self.robot = robot or RobotParams()
+        self.state = DashboardState(self.robot)
+        self.wake = asyncio.Event()  #: set to render now rather than at the next tick
+        self._tasks: set[asyncio.Future[Any]] = set()
+        self.on_reply: Callable[[str, CommandReply, Any], None] = lambda cmd, reply, client: None
+
+    def declare(self) -> None:
+        n, s = self.node, self.state
+        subs: tuple[tuple[str, type[Message], Callable[[Any], None]], ...] = (
+            ("pose", Pose, s.on_pose),
+            ("sim/truth", SimTruth, s.on_truth),
+            ("controller/status", ControllerStatus, self._on_status),
+            ("wheels/cmd", WheelCommand, s.on_cmd),
+            ("wheels/state", WheelState, s.on_wheels),
+            ("reference", Reference, s.on_reference),
+        )
+        for suffix, kind, handler in subs:
+            n.subscribe(suffix, kind, handler)
+        n.watch_liveliness(keys.alive_key(n.robot, "*"), self._on_alive)
+
+    def _on_status(self, st: ControllerStatus) -> None:
+        prev = self.state.latest_status
+        self.state.on_status(st)
+        if prev is None or prev.state != st.state:
+            self.wake.set()
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        self.state.on_alive(key, alive)
+        self.wake.set()
+
+    # --- commands -------------------------------------------------------------------------
+
+    def submit(self, coro: Coroutine[Any, Any, Any]) -> None:
+        """From any thread (viser's callbacks): run ``coro`` on the dashboard's loop."""
+        with contextlib.suppress(RuntimeError):  # loop closed: shutting down
+            asyncio.run_coroutine_threadsafe(self._guarded(coro), self.node.loop)
+
+    async def _guarded(self, coro: Coroutine[Any, Any, Any]) -> None:
+        try:
+            await coro
+        except Exception:
+            log.exception("dashboard command failed")
+
+    async def command(self, suffix: str, req: Message, client: Any = None, timeout: float = 2.0) -> CommandReply:
+        """Send one command, record its reply for the page, return it."""
+        reply = await query(self.node.session, self.node.key(suffix), req, timeout=timeout)
+        self.state.note_reply(suffix, reply)
+        if not reply.ok:
+            log.warning("%s refused: %s", suffix, reply.error)
+        self.on_reply(suffix, reply, client)
+        self.wake.set()
+        return reply
+
+    def refuse(self, command: str, error: str, client: Any = None) -> CommandReply:
+        """A command the dashboard refuses itself (bad input), shown like a refused reply."""
+        reply = CommandReply(ok=False, error=error)
+        self.state.note_reply(command, reply)
+        self.on_reply(command, reply, client)
+        self.wake.set()
+        return reply
+
+    async def start(
+        self,
+        trajectory: str,
+        trajectory_params: dict[str, Any],
+        controller: str,
+        controller_params: dict[str, Any],
+        reset: bool = False,
+        client: Any = None,
+    ) -> CommandReply:
+        if reset and self.state.simulated:
+            try:
+                traj = make_trajectory(trajectory, **trajectory_params)
+            except (ConfigError, TypeError, ValueError) as exc:
+                return self.refuse("controller/start", str(exc), client)
+            from wmr.sim import initial_pose
+
+            p0 = initial_pose(traj, INITIAL_OFFSET)
+            r = await self.command("sim/reset", ResetPose(x=p0.x, y=p0.y, theta=p0.theta), client)
+            if not r.ok:
+                return r
+        req = StartRequest(
+            trajectory=trajectory,
+            trajectory_params=trajectory_params,
+            controller=controller,
+            controller_params=controller_params,
+        )
+        reply = await self.command("controller/start", req, client)
+        if reply.ok:
+            try:
+                self.state.set_run(reply.detail)
+            except (ConfigError, TypeError, ValueError) as exc:  # should not happen: the controller built it
+                log.warning("cannot draw the run's path: %s", exc)
+        return reply
+
+    async def stop(self, client: Any = None) -> CommandReply:
+        return await self.command("controller/stop", Empty(), client)
+
+    async def estop(self, client: Any = None) -> CommandReply:
+        return await self.command("controller/estop", Empty(), client)
+
+    async def clear(self, client: Any = None) -> CommandReply:
+        return await self.command("controller/clear", Empty(), client)
+
+    async def gains(self, params: dict[str, Any], client: Any = None) -> CommandReply:
+        return await self.command("controller/gains", SetGains(params=params), client)
+
+    async def payload(self, kg: float, client: Any = None) -> CommandReply:
+        if not (math.isfinite(kg) and kg >= 0):
+            return self.refuse("sim/payload", f"payload must be >= 0 kg, got {kg}", client)
+        return await self.command("sim/payload", SetPayload(mass_kg=kg), client)
+
+    async def disturbance(self, name: str, client: Any = None) -> CommandReply:
+        return await self.command("sim/disturbance", SetDisturbance(name=name), client)
+
+    # --- load test ------------------------------------------------------------------------
+
+    async def load_test(self, req: LoadTestRequest, client: Any = None) -> None:
+        """Set up, run ``req.loops`` loops, stop, and write the results (see the module doc)."""
+        from services.live_experiment import Collector
+        from services.recorder import Recorder
+
+        cmd = "load test"
+        s = self.state
+        if s.load is not None and s.load.active:
+            self.refuse(cmd, "a load test is already running; stop it first", client)
+            return
+        if not s.services.get("controller"):
+            self.refuse(cmd, "no controller is alive (start the stack with `wmr up`)", client)
+            return
+        try:
+            traj = make_trajectory(req.trajectory, **req.trajectory_params)
+        except (ConfigError, TypeError, ValueError) as exc:
+            self.refuse(cmd, str(exc), client)
+            return
+        if req.loops < 1:
+            self.refuse(cmd, f"loops must be >= 1, got {req.loops}", client)
+            return
+        period = traj.period
+        if period is None:  # waypoints: one pass
+            assert isinstance(traj, Waypoints)
+            period, loops = traj.t[-1], 1
+        else:
+            loops = req.loops
+        load = LoadTest(
+            trajectory=req.trajectory,
+            controller=req.controller,
+            payload_kg=req.payload_kg,
+            disturbance=req.disturbance,
+            loops=loops,
+            duration_s=period * loops + END_MARGIN_S,
+        )
+        s.load = load
+        simulated = s.simulated
+        if simulated:
+            from wmr.sim import initial_pose
+
+            p0 = initial_pose(traj, INITIAL_OFFSET)
+            for suffix, msg in (
+                ("sim/disturbance", SetDisturbance(name=req.disturbance)),
+                ("sim/payload", SetPayload(mass_kg=req.payload_kg)),
+                ("sim/reset", ResetPose(x=p0.x, y=p0.y, theta=p0.theta)),
+            ):
+                r = await self.command(suffix, msg, client)
+                if not r.ok:
+                    load.phase, load.message = "failed", f"{suffix} refused: {r.error}"
+                    return
+        folder = self._new_folder()
+        load.folder = str(folder)
+        recorder = Recorder(folder / "run.mcap", self.node.robot)
+        recorder.attach(self.node.session)
+        collector = Collector(self.node.session, self.node.robot)
+        await asyncio.sleep(0.2)  # the subscriptions reach the router before the run starts
+        reply = await self.start(
+            req.trajectory, req.trajectory_params, req.controller, req.controller_params, False, client
+        )
+        if not reply.ok:
+            await asyncio.to_thread(collector.close)
+            await asyncio.to_thread(recorder.close)
+            load.phase, load.message = "failed", f"controller/start refused: {reply.error}"
+            return
+        t0 = float(reply.detail.get("t0", time.time()))
+        s.begin_load(load, t0, period)
+        self.wake.set()
+        started = time.time()
+        while time.time() - t0 < load.duration_s:
+            st = s.latest_status
+            if st is not None and st.stamp > started + 0.3 and st.state not in ("running", "deadman"):
+                load.interrupted = True  # stopped or e-stopped from a page or the CLI
+                break
+            await asyncio.sleep(0.05)
+        load.phase = "finishing"
+        self.wake.set()
+        st = s.latest_status
+        if st is None or st.state != "estop":
+            await self.command("controller/stop", Empty(), client)
+        await asyncio.sleep(0.1)
+        try:
+            metrics = await asyncio.to_thread(
+                self._write_results, folder, req, collector, recorder, t0, load, simulated, period
+            )
+        except Exception as exc:
+            log.exception("load test results")
+            load.phase, load.message = "failed", f"could not write the results: {exc}"
+            self.wake.set()
+            return
+        load.metrics = metrics
+        load.phase = "done"
+        load.message = f"results in {folder}"
+        self.wake.set()
+
+    def _new_folder(self) -> Path:
+        base = Path(self.cfg.runs_dir)
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        for i in range(100):
+            folder = base / (f"load-{stamp}" if i == 0 else f"load-{stamp}-{i}")
+            try:
+                folder.mkdir(parents=True)
+            except FileExistsError:
+                continue
+            return folder
+        raise ConfigError(f"cannot make a new folder under {base}")
+
+    def _write_results(
+        self,
+        folder: Path,
+        req: LoadTestRequest,
+        collector: Any,
+        recorder: Any,
+        t0: float,
+        load: LoadTest,
+        simulated: bool,
+        period: float,
+    ) -> dict[str, Any]:
+        """In a worker thread: stop recording, build the rows like ``wmr experiment --live``,
+        compute the metrics (per loop) and write the files."""
+        from services.live_experiment import rows_from_wire
+        from wmr.experiment import write_run_files
+        from wmr.metrics import compute_metrics
+        from wmr.sim import COLUMNS, ExperimentConfig, RunResult, resolve
+
+        got = collector.close()
+        recorder.close()
+        cfg = ExperimentConfig(
+            trajectory=req.trajectory,
+            trajectory_params=dict(req.trajectory_params),
+            controller=req.controller,
+            controller_params=dict(req.controller_params),
+            disturbance=req.disturbance,
+            load_kg=req.payload_kg,
+            duration=max(load.duration_s, 1e-3),
+            control_hz=max(round(self.state.current_pose_rate(time.time(), 5.0)), 1) if got["pose"] else 30.0,
+            settle_s=period if load.loops > 1 else 0.0,
+        )
+        rs = resolve(cfg)
+        data = rows_from_wire(rs, got, t0)
+        wall = max(time.time() - t0, 1e-9)
+        finite = bool(np.isfinite(data[:, : COLUMNS.index("saturated")]).all())
+        run = RunResult(data, wall, finite, {}, period=period)
+        metrics = compute_metrics(run, cfg.settle_s, cfg.robot.wheel_speed_limit)
+        metrics["interrupted"] = load.interrupted
+        metrics["loops_requested"] = load.loops
+        metrics["pose_rate_hz"] = len(got["pose"]) / wall
+        config = {
+            **rs.to_dict(),
+            "live": {"robot": self.node.robot, "simulated": simulated, "t0": t0, "source": "dashboard load test"},
+        }
+        title = (
+            f"load test: {req.trajectory} / {req.controller} / {req.disturbance} / {req.payload_kg:g} kg / "
+            f"{load.loops} loop{'s' if load.loops != 1 else ''}" + (" (interrupted)" if load.interrupted else "")
+        )
+        write_run_files(folder, config, run, metrics, cfg.settle_s, title)
+        load.files = {
+            "mcap": str(folder / "run.mcap"),
+            "report": str(folder / "report.png"),
+            "metrics": str(folder / "metrics.json"),
+            "timeseries": str(folder / "timeseries.csv"),
+        }
+        return metrics
+
+
+# --- the viser side ---------------------------------------------------------------------------
+
+STATE_COLOURS = {"running": "#2f9e44", "idle": "#868e96", "estop": "#e03131", "deadman": "#f08c00"}
+
+
+def _mm(v: float) -> str:
+    return f"{1000 * v:.1f}" if isinstance(v, (int, float)) and math.isfinite(v) else "–"
+
+
+def _num(v: float, fmt: str = ".3f") -> str:
+    return format(v, fmt) if math.isfinite(v) else "nan"
+
+
+def _series(label: str, colour: str, dash: list[int] | None = None) -> dict[str, Any]:
+    s: dict[str, Any] = {"label": label, "stroke": colour, "width": 1.5, "spanGaps": False}
+    if dash:
+        s["dash"] = dash
+    return s
+
+
+class Ui:
+    """The page: widgets and scene on the shared viser server, redrawn at a fixed rate."""
+
+    def __init__(self, server: Any, dash: Dashboard) -> None:
+        import viser
+
+        self.server = server
+        self.dash = dash
+        self.state = dash.state
+        self.frame = 0
+        self.waypoints: dict[str, Any] | None = None  #: t, x, y of the uploaded CSV
+        self.drawn_path_version = -1
+        self.shown_window = float(dash.cfg.window_s)
+        self.next_scene = 0.0
+        self.scene_frame = 0
+        gui = server.gui
+        gui.configure_theme(control_width="large", show_share_button=False, brand_color=(40, 90, 160))
+        gui.set_panel_label("wmr-dob")
+        self._build_scene()
+
+        # Always on top: the e-stop, the state and the last command's reply.
+        with gui.add_folder("Robot", expand_by_default=True):
+            self.estop_btn = gui.add_button("E-STOP", color="red", icon=viser.Icon.HAND_STOP)
+            self.clear_btn = gui.add_button("Clear e-stop", icon=viser.Icon.CHECK)
+            self.status_html = gui.add_html("")
+        tabs = gui.add_tab_group()
+        with tabs.add_tab("Run", viser.Icon.PLAYER_PLAY):
+            self.traj_dd = gui.add_dropdown("Trajectory", tuple(TRAJECTORIES), initial_value="circle")
+            self.ctrl_dd = gui.add_dropdown("Controller", tuple(CONTROLLERS), initial_value="dob")
+            self.start_btn = gui.add_button("Start", color="green", icon=viser.Icon.PLAYER_PLAY)
+            self.stop_btn = gui.add_button("Stop", icon=viser.Icon.PLAYER_STOP)
+            self.reset_cb = gui.add_checkbox("Reset the simulated robot to the path start", True)
+            self.traj_inputs: dict[str, dict[str, Any]] = {}
+            self.traj_folders: dict[str, Any] = {}
+            for name, params in TRAJ_PARAMS.items():
+                folder = gui.add_folder(f"{name} parameters", visible=name == "circle")
+                with folder:
+                    self.traj_inputs[name] = {k: gui.add_number(k, v, step=0.01) for k, v in params.items()}
+                self.traj_folders[name] = folder
+            wp = gui.add_folder("waypoints parameters", visible=False)
+            with wp:
+                self.upload = gui.add_upload_button("Upload CSV (t, x, y)", icon=viser.Icon.UPLOAD, mime_type=".csv")
+                self.interp_dd = gui.add_dropdown("interpolation", ("cubic", "linear"), initial_value="cubic")
+                self.wp_info = gui.add_markdown("no file loaded")
+            self.traj_folders["waypoints"] = wp
+            self.gain_inputs: dict[str, dict[str, Any]] = {}
+            self.gain_folders: dict[str, Any] = {}
+            for name in CONTROLLERS:
+                folder = gui.add_folder(f"{name} gains", visible=name == "dob")
+                with folder:
+                    self.gain_inputs[name] = {k: gui.add_number(k, v, step=0.001) for k, v in gain_fields(name).items()}
+                self.gain_folders[name] = folder
+            self.gains_btn = gui.add_button("Apply gains to the running law", icon=viser.Icon.ADJUSTMENTS)
+        with tabs.add_tab("Load test", viser.Icon.WEIGHT):
+            gui.add_markdown("Runs the trajectory and controller chosen under **Run**.")
+            self.payload_in = gui.add_number("Payload (kg)", 5.0, min=0.0, step=0.5)
+            self.dist_dd = gui.add_dropdown("Disturbance", tuple(BUILTIN_PROFILES), initial_value="realistic")
+            self.loops_in = gui.add_number("Loops", 4, min=1, max=100, step=1)
+            self.load_btn = gui.add_button("Run load test", color="blue", icon=viser.Icon.PLAYER_PLAY)
+            self.progress = gui.add_progress_bar(0.0, animated=False)
+            self.load_html = gui.add_html("")
+            self.dl_report = gui.add_button("Download report (PNG)", icon=viser.Icon.DOWNLOAD, disabled=True)
+            self.dl_mcap = gui.add_button("Download recording (MCAP)", icon=viser.Icon.DOWNLOAD, disabled=True)
+            self.dl_metrics = gui.add_button("Download metrics (JSON)", icon=viser.Icon.DOWNLOAD, disabled=True)
+            with gui.add_folder("Simulator now", expand_by_default=False):
+                self.apply_payload = gui.add_button("Set payload now")
+                self.apply_dist = gui.add_button("Set disturbance now")
+        with tabs.add_tab("Health", viser.Icon.ACTIVITY_HEARTBEAT):
+            self.health_html = gui.add_html("")
+
+        charts = gui.add_panel()
+        with charts.add_tab("Charts", viser.Icon.CHART_LINE):
+            self.window = gui.add_slider(
+                "Window (s)", min=5.0, max=120.0, step=5.0, initial_value=float(dash.cfg.window_s)
+            )
+            self.counter_html = gui.add_html("")
+            self.charts = self._build_charts()
+        gui.main_panel.dock_left()
+        gui.main_panel.set_width(340)
+        charts.dock_right()
+        charts.set_width(430)
+        self._wire()
+
+    # --- building -------------------------------------------------------------------------
+
+    def _build_scene(self) -> None:
+        sc = self.server.scene
+        sc.set_up_direction("+z")
+        sc.add_grid("/floor", width=4.0, height=4.0, cell_size=0.25, section_size=1.0, plane="xy")
+        self.server.initial_camera.position = (0.0, -1.2, 4.2)
+        self.server.initial_camera.look_at = (0.0, 0.0, 0.0)
+        self.path = sc.add_line_segments("/path", np.zeros((1, 2, 3)), (120, 120, 120), thickness=0.012)
+        self.d_point = sc.add_icosphere("/desired", radius=0.035, color=(247, 103, 7), cast_shadow=False)
+        self.robot = sc.add_frame("/robot", axes_length=0.16, axes_radius=0.012, origin_radius=0.02)
+        sc.add_box("/robot/body", dimensions=(0.22, 0.31, 0.04), color=(34, 139, 230), opacity=0.6, cast_shadow=False)
+        self.truth = sc.add_frame("/truth", axes_length=0.12, axes_radius=0.006, origin_radius=0.015, visible=False)
+        n = 200
+        self.trail_n = n
+        self.trail = sc.add_line_segments("/trail", np.zeros((n - 1, 2, 3)), (34, 139, 230), thickness=0.008)
+
+    def _build_charts(self) -> dict[str, Any]:
+        gui = self.server.gui
+        x = np.zeros(1)
+        nan = np.zeros(1)  # a first frame of zeros (uPlot cannot scale a NaN), replaced at once
+        common: dict[str, Any] = {
+            "scales": self._scales(self.dash.cfg.window_s),
+            "height": 132,
+            "legend": {"show": True, "live": False},
+            "cursor": {"show": False},
+        }
+        specs = {
+            "error": ("tracking error e (mm)", (_series("e1", "#1c7ed6"), _series("e2", "#f76707"))),
+            "disturbance": (
+                "disturbance: estimate and true (m/s)",
+                (
+                    _series("dhat1", "#1c7ed6"),
+                    _series("dhat2", "#f76707"),
+                    _series("d1 true", "#1c7ed6", [4, 4]),
+                    _series("d2 true", "#f76707", [4, 4]),
+                ),
+            ),
+            "wheels": (
+                "wheel speeds (rad/s)",
+                (
+                    _series("R cmd", "#1c7ed6"),
+                    _series("L cmd", "#f76707"),
+                    _series("R meas", "#1c7ed6", [4, 4]),
+                    _series("L meas", "#f76707", [4, 4]),
+                ),
+            ),
+            "timing": (
+                "pose rate (Hz) and latency (ms)",
+                (_series("pose rate", "#2f9e44"), _series("latency", "#ae3ec9")),
+            ),
+        }
+        out = {}
+        for key, (title, series) in specs.items():
+            data = (x, *([nan] * len(series)))
+            out[key] = gui.add_uplot(data, ({"label": "t (s)"}, *series), title=title, **common)
+        return out
+
+    @staticmethod
+    def _scales(window: float) -> dict[str, Any]:
+        return {"x": {"time": False, "range": (-window, 0.0)}}
+
+    def _wire(self) -> None:
+        d = self.dash
+
+        def client_of(event: Any) -> Any:
+            return getattr(event, "client", None)
+
+        self.estop_btn.on_click(lambda e: d.submit(d.estop(client_of(e))))
+        self.clear_btn.on_click(lambda e: d.submit(d.clear(client_of(e))))
+        self.stop_btn.on_click(lambda e: d.submit(d.stop(client_of(e))))
+        self.start_btn.on_click(lambda e: self._start(client_of(e)))
+        self.gains_btn.on_click(lambda e: d.submit(d.gains(self.gains(), client_of(e))))
+        self.load_btn.on_click(lambda e: self._load(client_of(e)))
+        self.apply_payload.on_click(lambda e: d.submit(d.payload(float(self.payload_in.value), client_of(e))))
+        self.apply_dist.on_click(lambda e: d.submit(d.disturbance(str(self.dist_dd.value), client_of(e))))
+        self.traj_dd.on_update(lambda e: self._show_traj())
+        self.ctrl_dd.on_update(lambda e: self._show_gains())
+        self.upload.on_upload(lambda e: self._uploaded(client_of(e)))
+        self.dl_report.on_click(lambda e: self._download("report", client_of(e)))
+        self.dl_mcap.on_click(lambda e: self._download("mcap", client_of(e)))
+        self.dl_metrics.on_click(lambda e: self._download("metrics", client_of(e)))
+        d.on_reply = self._notify
+
+    # --- reading the widgets (any thread) -------------------------------------------------
+
+    def _show_traj(self) -> None:
+        for name, folder in self.traj_folders.items():
+            folder.visible = name == self.traj_dd.value
+
+    def _show_gains(self) -> None:
+        for name, folder in self.gain_folders.items():
+            folder.visible = name == self.ctrl_dd.value
+
+    def trajectory(self) -> tuple[str, dict[str, Any]]:
+        name = str(self.traj_dd.value)
+        if name == "waypoints":
+            wp = dict(self.waypoints or {})
+            wp["interpolation"] = str(self.interp_dd.value)
+            return name, wp
+        return name, {k: float(h.value) for k, h in self.traj_inputs[name].items()}
+
+    def gains(self) -> dict[str, Any]:
+        return {k: float(h.value) for k, h in self.gain_inputs[str(self.ctrl_dd.value)].items()}
+
+    def _start(self, client: Any) -> None:
+        name, params = self.trajectory()
+        if name == "waypoints" and "t" not in params:
+            self.dash.submit(self._refuse("controller/start", "upload a waypoint CSV file first", client))
+            return
+        ctrl = str(self.ctrl_dd.value)
+        reset = bool(self.reset_cb.value)
+        self.dash.submit(self.dash.start(name, params, ctrl, self.gains(), reset, client))
+
+    async def _refuse(self, command: str, error: str, client: Any) -> None:
+        self.dash.refuse(command, error, client)
+
+    def _load(self, client: Any) -> None:
+        name, params = self.trajectory()
+        if name == "waypoints" and "t" not in params:
+            self.dash.submit(self._refuse("load test", "upload a waypoint CSV file first", client))
+            return
+        req = LoadTestRequest(
+            trajectory=name,
+            trajectory_params=params,
+            controller=str(self.ctrl_dd.value),
+            controller_params=self.gains(),
+            payload_kg=float(self.payload_in.value),
+            disturbance=str(self.dist_dd.value),
+            loops=int(self.loops_in.value),
+        )
+        self.dash.submit(self.dash.load_test(req, client))
+
+    def _uploaded(self, client: Any) -> None:
+        f = self.upload.value
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / (Path(f.name).name or "waypoints.csv")
+            path.write_bytes(f.content)
+            try:
+                wp = Waypoints.from_csv(path, str(self.interp_dd.value))
+            except ConfigError as exc:
+                self.wp_info.content = f"**{html.escape(f.name)}**: {html.escape(str(exc).replace(str(path), f.name))}"
+                self.dash.submit(self._refuse("waypoints", str(exc).replace(str(path), f.name), client))
+                return
+        self.waypoints = {"t": wp.t, "x": wp.x, "y": wp.y, "file": f.name}
+        self.wp_info.content = f"**{html.escape(f.name)}**: {len(wp.t)} points over {wp.t[-1] - wp.t[0]:.1f} s"
+        self.traj_dd.value = "waypoints"
+        self._show_traj()
+
+    def _download(self, kind: str, client: Any) -> None:
+        load = self.state.load
+        if client is None or load is None or kind not in load.files:
+            return
+        path = Path(load.files[kind])
+        try:
+            content = path.read_bytes()
+        except OSError as exc:
+            client.add_notification("Download failed", f"{path}: {exc.strerror}", color="red", auto_close_seconds=8)
+            return
+        client.send_file_download(f"{Path(load.folder).name}-{path.name}", content, save_immediately=True)
+
+    def _notify(self, command: str, reply: CommandReply, client: Any) -> None:
+        if reply.ok or client is None:
+            return
+        with contextlib.suppress(Exception):  # the tab may have closed meanwhile
+            client.add_notification(f"{command} refused", reply.error, color="red", auto_close_seconds=10)
+
+    # --- rendering (the dashboard's loop) -------------------------------------------------
+
+    def render(self, now: float) -> None:
+        self.frame += 1
+        s = self.state
+        window = float(self.window.value)
+        data = s.charts(now, window, self.dash.cfg.chart_points)
+        with self.server.atomic():
+            for key, handle in self.charts.items():
+                if window != self.shown_window:
+                    handle.scales = self._scales(window)
+                handle.data = data[key]
+            self.shown_window = window
+            if now >= self.next_scene:
+                self.next_scene = max(self.next_scene + 1.0 / self.dash.cfg.scene_hz, now)
+                self._render_scene(now)
+            self.status_html.content = self.status_text(now)
+            self.counter_html.content = (
+                f'<div id="wmr-frame" data-frame="{self.frame}" style="font-size:11px;color:#868e96">'
+                f"frame {self.frame}, {len(self.server.get_clients())} client(s), window {window:g} s</div>"
+            )
+            if self.frame % 3 == 0:
+                self.health_html.content = self.health_text(now)
+            self._render_load()
+
+    def _render_scene(self, now: float) -> None:
+        s = self.state
+        run = s.run
+        if run is not None and run.version != self.drawn_path_version and run.path.shape[0] >= 2:
+            self.drawn_path_version = run.version
+            pts = np.column_stack((run.path, np.zeros(run.path.shape[0])))
+            seg = np.stack((pts[:-1], pts[1:]), axis=1)
+            self.path = self.server.scene.add_line_segments("/path", seg, (120, 120, 120), thickness=0.012)
+        p = s.latest_pose
+        if p is not None and not p.marker_lost:
+            self.robot.position = (p.x, p.y, 0.02)
+            self.robot.wxyz = (math.cos(p.theta / 2), 0.0, 0.0, math.sin(p.theta / 2))
+        ref = s.latest_ref
+        if ref is not None:
+            self.d_point.position = (ref.x, ref.y, 0.03)
+        tr = s.latest_truth
+        fresh = tr is not None and now - tr.stamp < 1.0
+        self.truth.visible = fresh
+        if tr is not None and fresh:
+            self.truth.position = (tr.x, tr.y, 0.025)
+            self.truth.wxyz = (math.cos(tr.theta / 2), 0.0, 0.0, math.sin(tr.theta / 2))
+        self.scene_frame += 1
+        if self.scene_frame % 2 == 0:
+            xy = s.trail(now, self.dash.cfg.trail_s, self.trail_n)
+            pts = np.column_stack((xy, np.full(xy.shape[0], 0.005)))
+            self.trail.points = np.stack((pts[:-1], pts[1:]), axis=1).astype(np.float32)
+
+    def status_text(self, now: float) -> str:
+        s = self.state
+        st = s.latest_status
+        state = st.state if st is not None and now - st.stamp < 2.0 else ("no controller" if st is None else "silent")
+        colour = STATE_COLOURS.get(state, "#495057")
+        reason = html.escape(st.reason) if st is not None else "no status heard"
+        p = s.latest_pose
+        x, y, th = (p.x, p.y, p.theta) if p is not None else (math.nan, math.nan, math.nan)
+        c = s.latest_cmd
+        cr, cl, creason = (c.right, c.left, c.reason) if c is not None else (0.0, 0.0, "")
+        e = math.hypot(st.e1, st.e2) if st is not None else math.nan
+        t_run = st.t_run if st is not None else 0.0
+        run = s.run
+        what = f"{html.escape(st.controller or '-')} on {html.escape(st.trajectory or '-')}" if st is not None else "-"
+        r = s.last_reply
+        if r is None:
+            reply_html, rok, rcmd, rerr = "", "", "", ""
+        else:
+            rok, rcmd, rerr = ("1" if r.ok else "0"), r.command, r.error
+            ago = max(now - r.at, 0.0)
+            if r.ok:
+                reply_html = (
+                    f'<div style="color:#2f9e44;font-size:12px">✓ {html.escape(r.command)} ok ({ago:.0f} s ago)</div>'
+                )
+            else:
+                reply_html = (
+                    '<div id="wmr-error" style="color:#fff;background:#e03131;padding:6px 8px;border-radius:4px;'
+                    f'margin-top:4px;font-size:13px"><b>{html.escape(r.command)} refused</b>: '
+                    f"{html.escape(r.error)}</div>"
+                )
+        pose_rate = s.current_pose_rate(now)
+        return (
+            f'<div id="wmr-status" data-state="{html.escape(state)}" data-x="{_num(x, ".4f")}" '
+            f'data-y="{_num(y, ".4f")}" data-theta="{_num(th, ".4f")}" data-t-run="{t_run:.2f}" '
+            f'data-cmd-right="{cr:.4f}" data-cmd-left="{cl:.4f}" data-cmd-reason="{html.escape(creason)}" '
+            f'data-e-mm="{_mm(e)}" data-reply-ok="{rok}" data-reply-cmd="{html.escape(rcmd)}" '
+            f'data-reply-error="{html.escape(rerr)}" data-run-t0="{run.t0 if run else 0:.3f}" '
+            f'data-frame="{self.frame}" style="font-size:13px;line-height:1.45">'
+            f'<span style="background:{colour};color:#fff;padding:2px 8px;border-radius:10px;font-weight:600">'
+            f'{html.escape(state.upper())}</span> <span style="color:#495057">{reason}</span><br>'
+            f"{what}, t<sub>run</sub> {t_run:.1f} s, |e| {_mm(e)} mm<br>"
+            f"pose x {_num(x)} y {_num(y)} m, θ {_num(th, '.2f')} rad, {pose_rate:.0f} Hz<br>"
+            f"wheels cmd R {cr:+.2f} L {cl:+.2f} rad/s ({html.escape(creason)})"
+            f"{reply_html}</div>"
+        )
+
+    def health_text(self, now: float) -> str:
+        s = self.state
+        rows = []
+        for name in sorted(set(SERVICES) | set(s.services)):
+            if name == "dashboard":
+                continue
+            alive = s.services.get(name, False)
+            since = s.service_since.get(name)
+            when = f"{now - since:.0f} s" if since is not None else ""
+            mark = (
+                '<span style="color:#2f9e44">● alive</span>' if alive else '<span style="color:#e03131">○ absent</span>'
+            )
+            rows.append(
+                f'<tr data-service="{html.escape(name)}" data-alive="{int(alive)}"><td>{html.escape(name)}</td>'
+                f"<td>{mark}</td><td style='color:#868e96'>{when}</td></tr>"
+            )
+        rejected = sum(self.dash.node.rejected.values())
+        return (
+            '<div id="wmr-health" style="font-size:13px"><table style="width:100%">'
+            + "".join(rows)
+            + f"<tr><td>link (motor bridge)</td><td>{html.escape(s.link)}</td><td></td></tr></table>"
+            f"<div style='color:#868e96;font-size:12px;margin-top:6px'>{s.messages} messages in, "
+            f"{rejected} rejected as invalid</div></div>"
+        )
+
+    def _render_load(self) -> None:
+        load = self.state.load
+        if load is None:
+            self.load_html.content = (
+                '<div id="wmr-load" data-phase="none" style="font-size:13px;color:#868e96">no load test yet</div>'
+            )
+            return
+        stats = load.stats
+        self.progress.value = 100.0 * (stats.progress if stats is not None else 0.0) if load.phase != "done" else 100.0
+        head = (
+            f"<b>{html.escape(load.phase)}</b>: {html.escape(load.trajectory)} / {html.escape(load.controller)}, "
+            f"{load.payload_kg:g} kg, {html.escape(load.disturbance)}, "
+        )
+        if stats is not None and load.phase in ("running", "finishing"):
+            head += f"loop {stats.current_loop} of {load.loops}"
+        else:
+            head += f"{load.loops} loop{'s' if load.loops != 1 else ''}"
+        if load.interrupted:
+            head += " (interrupted)"
+        rows = []
+        if load.metrics is not None:
+            source = "true |e|, per loop"
+            for item in load.metrics.get("per_loop", []):
+                rows.append((item["loop"], item["rms_error_m"], item["max_error_m"]))
+            if not rows:
+                rows.append(
+                    ("all", load.metrics.get("rms_error_m", math.nan), load.metrics.get("max_error_m", math.nan))
+                )
+        else:
+            source = "measured |e|, live"
+            rows = [(r["loop"], r["rms_error_m"], r["max_error_m"]) for r in (stats.summary() if stats else [])]
+        table = "".join(
+            f'<tr class="loop-row" data-loop="{k}" data-rms-mm="{_mm(rms)}" data-max-mm="{_mm(mx)}">'
+            f"<td>{k}</td><td>{_mm(rms)}</td><td>{_mm(mx)}</td></tr>"
+            for k, rms, mx in rows
+        )
+        msg = f"<div style='color:#868e96;font-size:12px'>{html.escape(load.message)}</div>" if load.message else ""
+        self.load_html.content = (
+            f'<div id="wmr-load" data-phase="{html.escape(load.phase)}" style="font-size:13px">{head}'
+            f'<table style="width:100%;margin-top:4px"><tr><th>loop</th><th>RMS |e| mm</th><th>max |e| mm</th></tr>'
+            f"{table}</table><div style='color:#868e96;font-size:11px'>{source}</div>{msg}</div>"
+        )
+        ready = load.phase == "done"
+        for btn, kind in ((self.dl_report, "report"), (self.dl_mcap, "mcap"), (self.dl_metrics, "metrics")):
+            btn.disabled = not (ready and kind in load.files)
+
+
+# --- process ----------------------------------------------------------------------------------
+
+
+async def dashboard(node: Node, cfg: DashboardConfig, ready: Callable[[Ui], None] | None = None) -> None:
+    """Run the dashboard on ``node`` until cancelled (``ready(ui)`` once it serves)."""
+    import viser
+
+    dash = Dashboard(node, cfg)
+    dash.declare()
+    server = await asyncio.to_thread(viser.ViserServer, host=cfg.host, port=cfg.port, verbose=False)
+    try:
+        ui = await asyncio.to_thread(Ui, server, dash)
+        port = server.get_port()
+        if port != cfg.port:
+            log.warning("port %d was taken; serving on %d instead", cfg.port, port)
+        log.info("dashboard on http://%s:%d for robot %r", cfg.host, port, node.robot)
+        if ready is not None:
+            ready(ui)
+        period = 1.0 / cfg.render_hz
+        next_at = time.monotonic()
+        while True:
+            try:
+                ui.render(time.time())
+            except Exception:
+                log.exception("render failed")
+            next_at += period
+            delay = next_at - time.monotonic()
+            if delay < -period:  # fell behind (suspended?): do not try to catch up
+                next_at, delay = time.monotonic(), 0.0
+            dash.wake.clear()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(dash.wake.wait(), max(delay, 0.0))
+            if dash.wake.is_set():
+                next_at = time.monotonic()  # rendered early: the next regular frame is a period later
+    finally:
+        await asyncio.to_thread(server.stop)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="wmr dashboard",
+        description="The web dashboard (viser): scene, charts, commands and load tests, over zenoh only.",
+        epilog="example:\n  wmr dashboard --robot sim --connect tcp/127.0.0.1:7447 --port 8080\n"
+        "then open http://127.0.0.1:8080 (use --host 0.0.0.0 to share it on the network)",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_zenoh_args(p)
+    d = DashboardConfig()
+    p.add_argument(
+        "--host", default=os.environ.get("WMR_DASHBOARD_HOST", d.host), help="address to bind (default %(default)s)"
+    )
+    p.add_argument(
+        "--port",
+        type=int,
+        default=int(os.environ.get("WMR_DASHBOARD_PORT", d.port)),
+        help="HTTP port (default %(default)s)",
+    )
+    p.add_argument("--render-hz", type=float, default=d.render_hz, help="page updates per second (default %(default)s)")
+    p.add_argument(
+        "--scene-hz", type=float, default=d.scene_hz, help="3D scene updates per second (default %(default)s)"
+    )
+    p.add_argument("--window", type=float, default=d.window_s, help="initial chart window, s (default %(default)s)")
+    p.add_argument(
+        "--chart-points", type=int, default=d.chart_points, help="points per chart series (default %(default)s)"
+    )
+    p.add_argument("--runs-dir", default=str(d.runs_dir), help="folder for load-test results (default %(default)s)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    if not isinstance(logging.getLevelName(str(a.log_level).upper()), int):
+        raise ConfigError(f"--log-level must be DEBUG, INFO, WARNING or ERROR, got {a.log_level!r}")
+    if not 5.0 <= a.window <= 120.0:
+        raise ConfigError(f"--window must be within 5..120 s, got {a.window}")
+    cfg = DashboardConfig(
+        host=a.host,
+        port=a.port,
+        render_hz=a.render_hz,
+        scene_hz=a.scene_hz,
+        window_s=a.window,
+        chart_points=a.chart_points,
+        runs_dir=Path(a.runs_dir),
+    )
+    settings = zenoh_settings_from_args(a)
+
+    async def body(node: Node) -> None:
+        await dashboard(node, cfg)
+
+    return run_service("dashboard", a.robot, settings, body, a.log_level)
+
+
+__all__ = ["Dashboard", "DashboardConfig", "LoadTestRequest", "Ui", "build_parser", "dashboard", "main", "sample_path"]
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,283 @@
+"""The dashboard without a browser: its pure state (ring buffers, resampling, rates, per-loop
+accounting) and its zenoh wiring against a real loopback router with fake publishers and a
+fake controller."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+import urllib.request
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+from conftest import free_port
+
+from dashboard.app import Dashboard, DashboardConfig, Ui, dashboard, gain_fields
+from dashboard.state import DashboardState, LoopStats, Ring, rate_hz, resample, sample_path, tidy, time_grid
+from services.runtime import ZenohSettings, serve
+from wmr import keys
+from wmr.messages import (
+    CommandReply,
+    ControllerStatus,
+    Empty,
+    Pose,
+    SimTruth,
+    WheelCommand,
+    WheelState,
+    decode,
+    encode,
+)
+from wmr.metrics import compute_metrics
+from wmr.model import slip_disturbance, tracking_error
+from wmr.sim import COLUMNS, RunResult
+from wmr.trajectories import make_trajectory
+from wmr.types import Pose as CorePose
+
+# --- pure state -------------------------------------------------------------------------------
+
+
+def test_ring_keeps_the_newest_rows_oldest_first() -> None:
+    r = Ring(4, 2)
+    assert r.rows().shape == (0, 2) and r.last() is None
+    for i in range(6):
+        r.append(float(i), 10.0 * i)
+    assert len(r) == 4 and r.total == 6
+    assert r.rows()[:, 0].tolist() == [2.0, 3.0, 4.0, 5.0]
+    assert r.since(3.5)[:, 1].tolist() == [40.0, 50.0]
+    last = r.last()
+    assert last is not None and last.tolist() == [5.0, 50.0]
+    with pytest.raises(ValueError):
+        r.append(1.0)
+    r.clear()
+    assert len(r) == 0
+
+
+def test_resample_interpolates_and_leaves_gaps_as_nan() -> None:
+    rows = np.array([[0.0, 0.0], [1.0, 10.0], [2.0, 20.0], [5.0, 50.0]])
+    grid = np.array([-2.0, 0.5, 1.5, 3.5, 5.0, 8.0])
+    (y,) = resample(rows, grid, max_gap=0.6)
+    assert np.isnan(y[0]) and np.isnan(y[3]) and np.isnan(y[5])  # before, inside the gap, after
+    assert y[1] == pytest.approx(5.0) and y[2] == pytest.approx(15.0) and y[4] == pytest.approx(50.0)
+    (empty,) = resample(np.zeros((0, 2)), grid, 1.0)
+    assert np.isnan(empty).all()
+
+
+def test_time_grid_is_stable_between_frames() -> None:
+    a = time_grid(1000.03, 10.0, 100)
+    b = time_grid(1000.05, 10.0, 100)
+    assert a.size == 100 and np.allclose(a, b)  # same 0.1 s cell: the same samples
+    assert a[-1] <= 1000.05 and a[-1] - a[0] == pytest.approx(9.9)
+
+
+def test_tidy_never_starts_a_series_with_nan() -> None:
+    x = np.arange(5.0)
+    late = np.array([np.nan, np.nan, 1.0, 2.0, 3.0])
+    full = np.array([9.0, 8.0, 7.0, 6.0, 5.0])
+    none = np.full(5, np.nan)
+    tx, a, b, c = tidy(x, (full, late, none))
+    assert tx.tolist() == [2.0, 3.0, 4.0]
+    assert a.tolist() == [7.0, 6.0, 5.0] and b.tolist() == [1.0, 2.0, 3.0]
+    assert c[0] == 7.0 and np.isnan(c[1:]).all()  # one finite value that does not widen the range
+    tx, a = tidy(x, (none,))
+    assert tx.size == 1 and a.tolist() == [0.0]
+
+
+def test_rates() -> None:
+    assert rate_hz(np.array([0.0, 0.1, 0.2, 0.3])) == pytest.approx(10.0)
+    assert rate_hz(np.array([1.0])) == 0.0
+    s = DashboardState()
+    t0 = 1_000_000.0
+    for k in range(90):
+        s.on_pose(Pose(stamp=t0 + k / 30.0, seq=k, x=0.1 * k))
+    assert s.current_pose_rate(t0 + 89 / 30.0 + 1e-6) == pytest.approx(30.0, abs=1.0)
+    last = s.pose_rate.last()
+    assert last is not None and last[1] == pytest.approx(30.0, rel=1e-6)
+    s.on_cmd(WheelCommand(stamp=t0 + 3.02, right=1.0, left=1.0, pose_stamp=t0 + 3.0))
+    lat = s.latency.last()
+    assert lat is not None and lat[1] == pytest.approx(20.0)
+
+
+def test_loop_stats_match_compute_metrics_per_loop() -> None:
+    period, loops = 2.0, 3
+    t = np.arange(0.0, period * loops + 0.5, 1 / 30)
+    e = 0.01 + 0.005 * np.sin(3 * t) + 0.002 * (t // period)
+    stats = LoopStats(period, loops)
+    for ti, ei in zip(t, e, strict=True):
+        stats.add(float(ti), float(ei))
+    data = np.zeros((t.size, len(COLUMNS)))
+    data[:, COLUMNS.index("t")] = t
+    data[:, COLUMNS.index("e_norm")] = e
+    metrics = compute_metrics(RunResult(data, 1.0, True, {}, period=period), 0.0, 10.0)
+    ours = stats.summary()
+    assert [r["loop"] for r in ours] == [1, 2, 3] == [r["loop"] for r in metrics["per_loop"]]
+    for a, b in zip(ours, metrics["per_loop"], strict=True):
+        assert a["rms_error_m"] == pytest.approx(b["rms_error_m"])
+        assert a["max_error_m"] == pytest.approx(b["max_error_m"])
+        assert a["complete"]
+    assert stats.progress == 1.0 and stats.current_loop == 3
+    stats.add(math.nan, 1.0)  # ignored
+    assert len(stats.summary()) == 3
+
+
+def test_state_follows_a_run_and_computes_the_true_disturbance() -> None:
+    s = DashboardState()
+    t0 = 2_000_000.0
+    traj = make_trajectory("eight", omega=0.2)
+    run = s.set_run({"t0": t0, "trajectory": traj.params(), "controller": {"name": "dob", "lambda1": 2.0}})
+    assert run.period == pytest.approx(2 * math.pi / 0.2)
+    assert run.path.shape == (400, 2) and run.path[:, 0].max() == pytest.approx(1.0, abs=1e-3)
+    s.on_status(ControllerStatus(stamp=t0 + 1.0, state="running", trajectory="eight", t_run=0.99, pose_stamp=t0 + 0.99))
+    assert s.run is run, "the status of our own run keeps its parameters"
+    tr = SimTruth(stamp=t0 + 1.0, t_sim=1.0, x=0.1, y=0.05, theta=0.3, right=1.0, left=2.0,
+                  gamma_dot_right=0.01, gamma_dot_left=-0.02, eta_dot=0.005)  # fmt: skip
+    s.on_truth(tr)
+    te1, te2, _, _ = tracking_error(CorePose(tr.x, tr.y, tr.theta), traj.sample(1.0))
+    want = slip_disturbance(te1, te2, 0.01, -0.02, 0.005, s.robot.b)
+    last = s.d_true.last()
+    assert last is not None and last[1:].tolist() == pytest.approx(list(want))
+    # A run started elsewhere: t0 from its status, path from the reference trace.
+    s.on_status(ControllerStatus(stamp=t0 + 50, state="running", trajectory="circle", t_run=3.0, pose_stamp=t0 + 49))
+    assert s.run is not run and s.run is not None and s.run.t0 == pytest.approx(t0 + 46) and s.run.traj is None
+
+
+def test_charts_share_one_time_axis() -> None:
+    s = DashboardState()
+    now = 3_000_000.0
+    for k in range(300):
+        t = now - 10 + k / 30
+        s.on_status(ControllerStatus(stamp=t, state="running", e1=0.001 * k, e2=-0.001))
+        s.on_cmd(WheelCommand(stamp=t, right=1.0, left=2.0, pose_stamp=t - 0.01))
+        s.on_pose(Pose(stamp=t - 0.01, x=0.01 * k))
+    for k in range(1000):
+        s.on_wheels(WheelState(stamp=now - 10 + k / 100, right=1.0, left=2.0))
+    charts = s.charts(now, 20.0, 200)
+    assert set(charts) == {"error", "disturbance", "wheels", "timing"}
+    for data in charts.values():
+        assert len({a.size for a in data}) == 1 and data[0].size <= 200
+        assert all(np.isfinite(a[0]) for a in data)
+        assert data[0].max() <= 0.0 and data[0].min() >= -20.0
+    x, e1, _ = charts["error"]
+    assert x[0] >= -10.6  # the 10 s with no data before are left out (0.5 s of slack at the edge)
+    assert np.nanmax(e1) == pytest.approx(299.0, abs=5.0)  # mm
+    trail = s.trail(now, 5.0, 50)
+    assert trail.shape == (50, 2) and trail[-1, 0] == pytest.approx(2.99)
+
+
+def test_sample_path_of_waypoints_spans_them() -> None:
+    wp = make_trajectory("waypoints", t=[0, 1, 2], x=[0, 1, 2], y=[0, 1, 0])
+    path = sample_path(wp, 50)
+    assert path[0].tolist() == [0.0, 0.0] and path[-1].tolist() == pytest.approx([2.0, 0.0])
+
+
+def test_gain_fields_are_the_laws_numbers() -> None:
+    assert set(gain_fields("dob")) == {"lambda1", "lambda2", "L1", "L2", "delta"}
+    assert "r" not in gain_fields("kanayama") and gain_fields("kanayama")
+
+
+# --- wiring against a real router -------------------------------------------------------------
+
+ROBOT = "dashwire"
+
+
+async def wait_for(cond: Any, timeout: float, what: str) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return
+        await asyncio.sleep(0.02)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+async def test_zenoh_wiring_with_fake_services(zenoh_router: str, zenoh_client: zenoh.Session, tmp_path: Any) -> None:
+    session = zenoh_client
+    k = lambda suffix: keys.key(ROBOT, suffix)  # noqa: E731
+    started: list[bytes] = []
+
+    def on_start(q: zenoh.Query) -> None:  # a fake controller
+        started.append(q.payload.to_bytes() if q.payload is not None else b"")
+        detail = {"t0": time.time(), "trajectory": make_trajectory("circle").params(), "controller": {"name": "dob"}}
+        q.reply(q.key_expr, encode(CommandReply(ok=True, detail=detail)))
+        q.drop()
+
+    def on_estop(q: zenoh.Query) -> None:
+        q.reply(q.key_expr, encode(CommandReply(ok=False, error="fake controller says no")))
+        q.drop()
+
+    fakes: list[Any] = [
+        session.declare_queryable(k("controller/start"), on_start),
+        session.declare_queryable(k("controller/estop"), on_estop),
+        session.liveliness().declare_token(keys.alive_key(ROBOT, "simulator")),
+        session.liveliness().declare_token(keys.alive_key(ROBOT, "controller")),
+    ]
+    pubs = {s: session.declare_publisher(k(s)) for s in ("pose", "controller/status", "wheels/cmd", "sim/truth")}
+    port = free_port()
+    cfg = DashboardConfig(port=port, runs_dir=tmp_path / "runs", render_hz=20.0)
+    got: list[Ui] = []
+    stop = asyncio.Event()
+    task = asyncio.ensure_future(
+        serve("dashboard", ROBOT, ZenohSettings(connect=(zenoh_router,)), lambda n: dashboard(n, cfg, got.append), stop)
+    )
+    try:
+        await wait_for(lambda: bool(got), 20, "dashboard serving")
+        ui = got[0]
+        dash: Dashboard = ui.dash
+        tokens = {str(r.ok.key_expr) for r in session.liveliness().get(keys.alive_key(ROBOT, "*")) if r.ok}
+        assert keys.alive_key(ROBOT, "dashboard") in tokens
+        await wait_for(lambda: dash.state.services["simulator"] and dash.state.services["controller"], 5, "liveliness")
+        page = await asyncio.to_thread(lambda: urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=5).read())
+        assert b"<html" in page[:200].lower()
+
+        t = time.time()
+        for i in range(20):
+            pubs["pose"].put(encode(Pose(stamp=t + i / 30, seq=i, x=0.5 + 0.01 * i, y=0.2, theta=0.1)))
+            pubs["controller/status"].put(encode(ControllerStatus(stamp=t + i / 30, state="idle", e1=0.002)))
+            pubs["wheels/cmd"].put(encode(WheelCommand(stamp=t + i / 30, right=0.5, left=-0.5)))
+        pubs["sim/truth"].put(encode(SimTruth(stamp=t, t_sim=0.0, x=0.51, y=0.2, theta=0.1, right=0.0, left=0.0)))
+        pubs["pose"].put(b'{"stamp": "not a number"}')  # counted as rejected, never shown
+        await wait_for(lambda: len(dash.state.poses) == 20 and len(dash.state.cmds) == 20, 5, "samples")
+        await wait_for(lambda: dash.state.latest_truth is not None, 5, "truth")
+        await wait_for(lambda: sum(dash.node.rejected.values()) == 1, 5, "rejected count")
+        pose = dash.state.latest_pose
+        assert pose is not None and pose.x == pytest.approx(0.69)
+
+        frame = ui.frame
+        await wait_for(lambda: ui.frame >= frame + 4, 2, "rendering at a fixed rate")
+        assert 'data-state="idle"' in ui.status_html.content
+        assert "alive" in ui.health_html.content and "n/a" in ui.health_html.content
+
+        # A start from a viser thread: handed to the loop, its reply's run drawn.
+        await asyncio.to_thread(dash.submit, dash.start("circle", {"radius": 1.0}, "dob", {"lambda1": 2.0}))
+        await wait_for(lambda: dash.state.run is not None, 5, "start reply")
+        assert started and decode_start(started[0])["trajectory_params"] == {"radius": 1.0}
+        run = dash.state.run
+        assert run is not None and run.path.shape[0] > 100
+        await wait_for(lambda: ui.drawn_path_version == run.version, 2, "path drawn")
+
+        # A refused command: the error text reaches the page's status box.
+        reply = await dash.command("controller/estop", Empty())
+        assert not reply.ok
+        await wait_for(lambda: "fake controller says no" in ui.status_html.content, 2, "refusal shown")
+        assert 'id="wmr-error"' in ui.status_html.content
+
+        # No one answers controller/stop here: a clear "no answer" error, not a hang.
+        reply = await dash.command("controller/stop", Empty(), timeout=0.5)
+        assert not reply.ok and "no answer" in reply.error
+    finally:
+        stop.set()
+        await asyncio.wait_for(task, 15)
+        for f in fakes:
+            f.undeclare()
+        for p in pubs.values():
+            p.undeclare()
+    tokens = {str(r.ok.key_expr) for r in session.liveliness().get(keys.alive_key(ROBOT, "*"), timeout=1.0) if r.ok}
+    assert keys.alive_key(ROBOT, "dashboard") not in tokens
+
+
+def decode_start(payload: bytes) -> dict[str, Any]:
+    from wmr.messages import StartRequest
+
+    req = decode(StartRequest, payload)
+    return {"trajectory": req.trajectory, "trajectory_params": req.trajectory_params}

@@ -1,0 +1,260 @@
+"""The dashboard in a real browser (Playwright driving Debian's Chromium) against a running
+simulated stack: `wmr simulator`, `wmr controller` and `wmr dashboard` subprocesses on a
+loopback zenoh router.
+
+One test walks the main path (two tabs open, so the shared state is checked too): choose the
+eight, start, see the robot move and the error chart update, e-stop (the wheels go to zero
+on the wire and on the page), a refused command shows its error, then a one-loop load test
+whose per-loop summary is read from the page and whose report downloads. Timing figures are
+measured in ``bench/bench_dashboard.py``, not asserted here.
+
+Set ``WMR_UPDATE_SCREENSHOT=1`` to also copy the screenshot to ``docs/images/dashboard.png``.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import msgspec
+import pytest
+import zenoh
+from conftest import free_port
+
+from wmr import keys
+from wmr.messages import WheelCommand, decode
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+ROBOT = "dashtest"
+REPO = Path(__file__).resolve().parents[1]
+
+playwright_sync = pytest.importorskip("playwright.sync_api")
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no Chromium at {CHROMIUM}"),
+]
+
+
+def spawn(args: list[str], log: Path, env: dict[str, str]) -> subprocess.Popen[bytes]:
+    with open(log, "ab") as out:
+        return subprocess.Popen(
+            [sys.executable, "-m", *args], stdout=out, stderr=out, stdin=subprocess.DEVNULL, env=env, cwd=REPO
+        )
+
+
+def stop(p: subprocess.Popen[bytes]) -> None:
+    if p.poll() is None:
+        p.terminate()
+        try:
+            p.wait(5)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def alive(session: zenoh.Session, service: str) -> bool:
+    return any(r.ok is not None for r in session.liveliness().get(keys.alive_key(ROBOT, service), timeout=0.5))
+
+
+def wait_until(cond: Any, timeout: float, what: str) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+class CmdTap:
+    """Every wheels/cmd on the wire with its arrival time."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.lock = threading.Lock()
+        self.items: list[tuple[float, WheelCommand]] = []
+
+        def on(sample: zenoh.Sample) -> None:
+            try:
+                msg = decode(WheelCommand, sample.payload.to_bytes())
+            except (msgspec.DecodeError, msgspec.ValidationError):
+                return
+            with self.lock:
+                self.items.append((time.monotonic(), msg))
+
+        self.sub = session.declare_subscriber(keys.key(ROBOT, "wheels/cmd"), on)
+
+    def since(self, t: float) -> list[WheelCommand]:
+        with self.lock:
+            return [m for (ta, m) in self.items if ta >= t]
+
+
+@pytest.fixture
+def dashboard_stack(zenoh_router: str, zenoh_client: zenoh.Session, tmp_path: Path) -> Iterator[dict[str, Any]]:
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "XDG_STATE_HOME": str(tmp_path / "state")}
+    common = ["--robot", ROBOT, "--connect", zenoh_router]
+    port = free_port()
+    procs = {
+        "simulator": spawn(["wmr", "simulator", *common, "--disturbance", "realistic"], tmp_path / "sim.log", env),
+        "controller": spawn(
+            ["wmr", "controller", *common, "--state-file", str(tmp_path / "controller.json")],
+            tmp_path / "controller.log",
+            env,
+        ),
+        "dashboard": spawn(
+            ["dashboard", *common, "--port", str(port), "--runs-dir", str(tmp_path / "runs")],
+            tmp_path / "dashboard.log",
+            env,
+        ),
+    }
+    try:
+        for name in procs:
+            wait_until(lambda n=name: alive(zenoh_client, n), 30, f"{name} alive")
+        yield {"url": f"http://127.0.0.1:{port}/", "session": zenoh_client, "dir": tmp_path, "procs": procs}
+    finally:
+        for p in procs.values():
+            stop(p)
+
+
+def pick(page: Any, option: str) -> None:
+    """Choose ``option`` in the open dropdown (a Mantine select)."""
+    item = page.get_by_role("option", name=option, exact=True)
+    item.wait_for()
+    item.click(force=True)
+
+
+def status(page: Any) -> dict[str, str]:
+    got: dict[str, str] | None = page.evaluate(
+        "() => { const e = document.querySelector('#wmr-status'); return e ? {...e.dataset} : null }"
+    )
+    return got or {}
+
+
+ERROR_CHART_JS = """() => {
+  const tp = window.__viserTestpoints && window.__viserTestpoints.uplots;
+  if (!tp) return null;
+  for (const v of Object.values(tp)) {
+    const u = v.chart;
+    if (u.series.length > 1 && u.series[1].label === 'e1') {
+      const d = u.data;
+      return {n: d[0].length, last: Array.from(d[1]).slice(-5), created: v.createCount};
+    }
+  }
+  return null;
+}"""
+
+
+def test_dashboard_drives_the_stack_from_the_browser(dashboard_stack: dict[str, Any]) -> None:
+    sync_playwright = playwright_sync.sync_playwright
+    tmp_path: Path = dashboard_stack["dir"]
+    tap = CmdTap(dashboard_stack["session"])
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+        try:
+            ctx = browser.new_context(viewport={"width": 1280, "height": 800}, accept_downloads=True)
+            page, other = ctx.new_page(), ctx.new_page()
+            for pg in (page, other):
+                pg.goto(dashboard_stack["url"])
+                pg.wait_for_selector("#wmr-status", timeout=30_000)
+            wait_until(lambda: status(page).get("state") in ("idle", "estop"), 10, "controller status on the page")
+
+            # Choose the eight and start it.
+            page.get_by_label("Trajectory", exact=True).click(force=True)
+            pick(page, "eight")
+            page.get_by_label("amp_x", exact=True).filter(visible=True).wait_for()
+            before = status(page)
+            chart_before = page.evaluate(ERROR_CHART_JS)
+            page.get_by_role("button", name="Start", exact=True).click(force=True)
+            wait_until(lambda: status(page).get("state") == "running", 5, "running on the page")
+            assert status(page)["replyCmd"] == "controller/start"
+            time.sleep(2.0)
+            now = status(page)
+            moved = abs(float(now["x"]) - float(before["x"])) + abs(float(now["y"]) - float(before["y"]))
+            assert moved > 0.05, (before, now)
+            assert float(now["tRun"]) > 1.0
+            chart_now = page.evaluate(ERROR_CHART_JS)
+            assert chart_now is not None and chart_now["last"] != chart_before["last"], "the error chart updates"
+            assert chart_now["created"] == 1, "the chart is updated, not rebuilt"
+            # The other tab sees the same run and the same widget values (shared state).
+            assert status(other)["state"] == "running"
+            assert other.get_by_label("Trajectory", exact=True).input_value() == "eight"
+            close = page.locator("button.mantine-Notification-closeButton")
+            for i in range(close.count()):
+                close.nth(i).click(force=True)
+            shot = tmp_path / "dashboard.png"
+            page.screenshot(path=str(shot))
+            if os.environ.get("WMR_UPDATE_SCREENSHOT") == "1":
+                from PIL import Image  # matplotlib's dependency
+
+                out = REPO / "docs" / "images" / "dashboard.png"
+                out.parent.mkdir(parents=True, exist_ok=True)
+                with Image.open(shot) as im:  # a 128-colour palette: a third of the size, same look
+                    im.convert("RGB").quantize(colors=128).save(out, optimize=True)
+
+            # E-stop: zero commands on the wire and on the page.
+            clicked = time.monotonic()
+            page.get_by_role("button", name="E-STOP", exact=True).click(force=True)
+            wait_until(lambda: status(page).get("state") == "estop", 3, "estop on the page")
+            wait_until(lambda: len(tap.since(clicked)) > 3, 3, "commands after the e-stop")
+            wait_until(lambda: status(page).get("cmdReason") == "estop", 3, "estop command on the page")
+            assert float(status(page)["cmdRight"]) == 0.0 and float(status(page)["cmdLeft"]) == 0.0
+            after = tap.since(clicked)
+            first = next(i for i, c in enumerate(after) if c.reason == "estop")
+            assert all(c.right == 0.0 and c.left == 0.0 and c.reason == "estop" for c in after[first:]), after[first:]
+            assert status(other)["state"] == "estop"
+
+            # A refused command shows its reason.
+            page.get_by_role("button", name="Start", exact=True).click(force=True)
+            page.wait_for_selector("#wmr-error", timeout=3000)
+            assert "emergency stop is active" in page.inner_text("#wmr-error")
+            assert "emergency stop is active" in other.inner_text("#wmr-error")
+
+            # Clear, then a one-loop load test of a fast circle.
+            page.get_by_role("button", name="Clear e-stop").click(force=True)
+            wait_until(lambda: status(page).get("state") == "idle", 3, "idle after clear")
+            page.get_by_label("Trajectory", exact=True).click(force=True)
+            pick(page, "circle")
+            for label, value in (("radius", "0.2"), ("omega", "1.0")):
+                box = page.get_by_label(label, exact=True).filter(visible=True)
+                box.fill(value)
+                box.press("Enter")
+            page.get_by_role("tab", name="Load test").click(force=True)
+            loops = page.get_by_label("Loops", exact=True)
+            loops.fill("1")
+            loops.press("Enter")
+            page.get_by_role("button", name="Run load test").click(force=True)
+            page.wait_for_selector('#wmr-load[data-phase="running"]', timeout=5000)
+            page.wait_for_selector('#wmr-load[data-phase="done"]', timeout=25_000)
+            rows = page.locator("#wmr-load tr.loop-row")
+            assert rows.count() == 1
+            rms, peak = (
+                float(rows.first.get_attribute("data-rms-mm") or "nan"),
+                float(rows.first.get_attribute("data-max-mm") or "nan"),
+            )
+            assert 0.0 < rms <= peak < 500.0, (rms, peak)
+            with page.expect_download(timeout=10_000) as dl:
+                page.get_by_role("button", name="Download report (PNG)").click(force=True)
+            target = tmp_path / "downloaded-report.png"
+            dl.value.save_as(str(target))
+            assert target.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+            folders = list((tmp_path / "runs").iterdir())
+            assert len(folders) == 1
+            assert {"run.mcap", "report.png", "metrics.json", "config.json", "timeseries.csv"} <= {
+                p.name for p in folders[0].iterdir()
+            }
+        finally:
+            browser.close()
+        tap.sub.undeclare()
