@@ -131,6 +131,7 @@ class Recorder:
         overwrite: bool = False,
         flush_interval: float = FLUSH_INTERVAL_S,
         chunk_size: int = CHUNK_SIZE,
+        frames: bool = False,
     ) -> None:
         self.path = Path(path)
         self.robot = robot
@@ -157,6 +158,8 @@ class Recorder:
         self._stopping = threading.Event()
         self._error: BaseException | None = None
         self.dropped = 0  #: samples lost because the writer fell QUEUE_LIMIT behind
+        #: camera frames are ~30 MB/s raw: left out unless asked for
+        self._skip = () if frames else (f"{keys.PREFIX}/{robot}/camera/frame",)
         try:
             self._writer.start(profile="", library=f"wmr-dob {__version__} (mcap-python)")
             self._writer.add_metadata("wmr", {"robot": robot, "key_expr": self.key_expr, "version": __version__})
@@ -178,6 +181,8 @@ class Recorder:
 
     def _on_sample(self, sample: zenoh.Sample) -> None:  # zenoh thread: queue and return
         if sample.kind != zenoh.SampleKind.PUT or self._stopping.is_set():
+            return
+        if self._skip and str(sample.key_expr) in self._skip:
             return
         try:
             self._queue.put_nowait((str(sample.key_expr), time.time_ns(), sample.payload.to_bytes()))
@@ -393,6 +398,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="FILE.mcap", help="output MCAP file (must not exist unless --force)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after this many seconds (default: until Ctrl-C)")
     p.add_argument("--force", action="store_true", help="replace an existing output file")
+    p.add_argument("--frames", action="store_true", help="also record camera frames (about 30 MB/s raw)")
     add_zenoh_args(p)
     return p
 
@@ -418,7 +424,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     duration = None if a.duration is None else require_positive("--duration", a.duration)
     settings = zenoh_settings_from_args(a)
     zenoh_config(settings)  # a bad zenoh config file is a one-line error before the file is created
-    recorder = Recorder(a.out, a.robot, overwrite=a.force)
+    recorder = Recorder(a.out, a.robot, overwrite=a.force, frames=a.frames)
     started = time.monotonic()
 
     async def body(node: Node) -> None:

@@ -181,6 +181,12 @@ def cmd_list(a: argparse.Namespace) -> int:
 DELEGATED: dict[str, tuple[str, str]] = {
     "simulator": ("services.simulator.service", "run the real-time simulated robot (plant, motors, camera pose)"),
     "controller": ("services.controller.service", "run the tracking controller service"),
+    "motor_bridge": ("services.motor_bridge.service", "bridge wheel commands to the wheel microcontroller (serial)"),
+    "dashboard": ("dashboard.app", "serve the web dashboard (viser) of a robot"),
+    "vision": ("services.vision.service", "run the overhead-camera ArUco tracker (or track a recording offline)"),
+    "camera-sim": ("services.vision.camera_sim", "render the simulated overhead camera's frames from sim/truth"),
+    "calibrate": ("services.vision.calibrate", "calibrate the camera: intrinsics, floor frame"),
+    "markers": ("services.vision.markers", "write print-ready marker and checkerboard sheets"),
     "up": ("services.launcher", "start a zenoh router and the whole simulated stack"),
     "status": ("services.status", "show which services are alive and what the robot is doing"),
     "record": ("services.recorder", "record every key of a robot to an MCAP file"),

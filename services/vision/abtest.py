@@ -1,0 +1,262 @@
+"""Closed loop through the rendered camera and the tracker, against perfect poses (A/B).
+
+Until the simulator can stop publishing its own poses, the plant and the controller live in
+two robot namespaces joined by a relay in this process::
+
+    simulator (robot PLANT) --sim/truth--> camera-sim (PLANT) --camera/frame--> vision (CTRL, key vision/pose)
+    relay: PLANT wheels/state, sim/truth -> CTRL;  CTRL wheels/cmd -> PLANT;
+           CTRL pose <- PLANT pose (run "perfect": the simulator's noiseless poses)
+                     <- CTRL vision/pose (run "vision": the tracker's poses)
+
+Every process runs during both runs, the relay adds the same hop to both, and both poses
+come at the same rate: the only difference is where the controller's pose comes from. Each
+run is a ``wmr experiment --live`` on robot CTRL (same metrics as every live run).
+
+``python -m services.vision.abtest --duration 40 --settle 20`` prints and writes the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from services.runtime import ZenohSettings, query_sync, zenoh_config
+from wmr import keys
+from wmr.messages import ResetPose
+
+PLANT, CTRL = "abplant", "abctrl"
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Relay:
+    def __init__(self, session: zenoh.Session) -> None:
+        self.session = session
+        self.pose_from = "perfect"  #: or "vision"
+        self.subs: list[Any] = []
+        self.pubs: dict[str, Any] = {}
+        self.lock = threading.Lock()
+        self.counts: dict[str, int] = {}
+        self._link(f"wmr/{PLANT}/wheels/state", f"wmr/{CTRL}/wheels/state")
+        self._link(f"wmr/{PLANT}/sim/truth", f"wmr/{CTRL}/sim/truth")
+        self._link(f"wmr/{CTRL}/wheels/cmd", f"wmr/{PLANT}/wheels/cmd")
+        self._link(f"wmr/{PLANT}/pose", f"wmr/{CTRL}/pose", when="perfect")
+        self._link(f"wmr/{CTRL}/vision/pose", f"wmr/{CTRL}/pose", when="vision")
+
+    def _link(self, src: str, dst: str, when: str | None = None) -> None:
+        if dst not in self.pubs:
+            self.pubs[dst] = self.session.declare_publisher(dst, encoding=zenoh.Encoding.APPLICATION_JSON)
+        pub = self.pubs[dst]
+
+        def on(sample: zenoh.Sample) -> None:
+            if when is not None and when != self.pose_from:
+                return
+            pub.put(sample.payload.to_bytes())
+            with self.lock:
+                self.counts[src] = self.counts.get(src, 0) + 1
+
+        self.subs.append(self.session.declare_subscriber(src, on))
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+        for p in self.pubs.values():
+            p.undeclare()
+
+
+def spawn(args: list[str], log: Path) -> subprocess.Popen[bytes]:
+    with open(log, "ab") as out:
+        return subprocess.Popen(
+            [sys.executable, *args],
+            stdout=out,
+            stderr=out,
+            stdin=subprocess.DEVNULL,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+
+
+def alive(session: zenoh.Session, robot: str, service: str) -> bool:
+    replies = session.liveliness().get(keys.alive_key(robot, service), timeout=0.5)
+    return any(r.ok is not None for r in replies)
+
+
+def wait_alive(session: zenoh.Session, robot: str, service: str, timeout: float = 30.0) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if alive(session, robot, service):
+            return
+        time.sleep(0.1)
+    raise RuntimeError(f"{service} ({robot}) did not come alive within {timeout} s")
+
+
+def run_ab(
+    duration: float = 20.0,
+    settle: float = 10.0,
+    rate: float = 30.0,
+    width: int = 1280,
+    height: int = 720,
+    disturbance: str = "realistic",
+    trajectory: str = "circle",
+    workdir: Path | None = None,
+    order: tuple[str, ...] = ("perfect", "vision"),
+) -> dict[str, Any]:
+    """Both runs; returns their metrics and the ratio vision / perfect of the steady RMS error."""
+    from services.live_experiment import run_live
+    from wmr.sim import ExperimentConfig, initial_pose, resolve
+
+    work = Path(workdir or tempfile.mkdtemp(prefix="wmr-ab-"))
+    work.mkdir(parents=True, exist_ok=True)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = zenoh.open(zenoh_config(ZenohSettings(mode="router", connect=(), listen=(endpoint,))))
+    session = zenoh.open(zenoh_config(ZenohSettings(connect=(endpoint,))))
+    procs: list[subprocess.Popen[bytes]] = []
+    relay = Relay(session)
+    out: dict[str, Any] = {
+        "duration_s": duration,
+        "settle_s": settle,
+        "rate_hz": rate,
+        "resolution": [width, height],
+        "disturbance": disturbance,
+        "trajectory": trajectory,
+    }
+    try:
+        z = ["--connect", endpoint]
+        procs.append(
+            spawn(
+                [
+                    "-m",
+                    "services.simulator",
+                    "--robot",
+                    PLANT,
+                    *z,
+                    "--pose-hz",
+                    str(rate),
+                    "--disturbance",
+                    disturbance,
+                ],
+                work / "simulator.log",
+            )
+        )
+        procs.append(
+            spawn(
+                ["-m", "services.controller", "--robot", CTRL, *z, "--state-file", str(work / "controller.json")],
+                work / "controller.log",
+            )
+        )
+        procs.append(
+            spawn(
+                [
+                    "-m",
+                    "services.vision",
+                    "camera-sim",
+                    "--robot",
+                    PLANT,
+                    *z,
+                    "--rate",
+                    str(rate),
+                    "--width",
+                    str(width),
+                    "--height",
+                    str(height),
+                ],
+                work / "camera-sim.log",
+            )
+        )
+        procs.append(
+            spawn(
+                [
+                    "-m",
+                    "services.vision",
+                    "vision",
+                    "--robot",
+                    CTRL,
+                    *z,
+                    "--pose-key",
+                    "vision/pose",
+                    "--source",
+                    f"zenoh:wmr/{PLANT}/camera/frame",
+                ],
+                work / "vision.log",
+            )
+        )
+        for robot, name in ((PLANT, "simulator"), (CTRL, "controller"), (PLANT, "camera-sim"), (CTRL, "vision")):
+            wait_alive(session, robot, name)
+        cfg = ExperimentConfig(
+            trajectory=trajectory, disturbance=disturbance, duration=duration, settle_s=settle, control_hz=rate
+        )
+        pose0 = initial_pose(resolve(cfg).trajectory, cfg.initial_offset)
+        for which in order:
+            relay.pose_from = which
+            reply = query_sync(
+                session, keys.key(PLANT, "sim/reset"), ResetPose(x=pose0.x, y=pose0.y, theta=pose0.theta), timeout=5
+            )
+            if not reply.ok:
+                raise RuntimeError(f"sim/reset refused: {reply.error}")
+            time.sleep(1.0)  # the tracker re-acquires the robot at its new place
+            a = argparse.Namespace(
+                robot=CTRL, connect=endpoint, out=str(work / which), force=True, quiet=True, no_report=True
+            )
+            code = run_live(a, cfg)
+            metrics = json.loads((work / which / "metrics.json").read_text())
+            out[which] = {
+                k: metrics[k]
+                for k in ("steady_rms_error_m", "rms_error_m", "max_error_m", "pose_rate_hz", "finite")
+                if k in metrics
+            }
+            out[which]["exit"] = code
+        p, v = out["perfect"]["steady_rms_error_m"], out["vision"]["steady_rms_error_m"]
+        out["ratio_vision_over_perfect"] = v / p if p > 0 else float("inf")
+        out["workdir"] = str(work)
+        return out
+    finally:
+        relay.close()
+        for proc in procs:
+            if proc.poll() is None:
+                proc.terminate()
+        for proc in procs:
+            try:
+                proc.wait(5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        session.close()
+        router.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m services.vision.abtest", description=__doc__.splitlines()[0])
+    p.add_argument("--duration", type=float, default=40.0)
+    p.add_argument("--settle", type=float, default=20.0)
+    p.add_argument("--rate", type=float, default=30.0)
+    p.add_argument("--width", type=int, default=1280)
+    p.add_argument("--height", type=int, default=720)
+    p.add_argument("--disturbance", default="realistic")
+    p.add_argument("--trajectory", default="circle")
+    p.add_argument("--workdir", type=Path)
+    p.add_argument("--json", type=Path, help="also write the figures here")
+    a = p.parse_args(argv)
+    res = run_ab(a.duration, a.settle, a.rate, a.width, a.height, a.disturbance, a.trajectory, a.workdir)
+    text = json.dumps(res, indent=2)
+    print(text)
+    if a.json:
+        a.json.write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,409 @@
+"""``wmr vision``: the overhead-camera tracker. Frames in, :class:`~wmr.messages.Pose` out.
+
+Sources: ``zenoh`` (the simulated camera's frames on ``wmr/<robot>/camera/frame``, or
+``zenoh:KEY`` for another key), a camera device (``0``, ``/dev/video2``), a video file, an
+RTSP/HTTP URL, or a folder of images. With ``--output poses.csv`` it runs offline (no zenoh)
+and writes one row per frame; add ``--publish`` to also publish while writing.
+
+Poses go to ``wmr/<robot>/<pose-key>`` (default ``pose``), stamped with the frame's capture
+time, ``source = "vision"``; a frame without the marker (or with an implausible jump) gives
+``marker_lost = true`` and quality 0. The tracker works on the newest frame only: frames that
+arrive while it is busy are dropped (and counted), never queued.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import csv
+import logging
+import math
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import cv2
+import numpy as np
+import zenoh
+from numpy.typing import NDArray
+
+from services.runtime import Node, add_zenoh_args, run_service, zenoh_settings_from_args
+from services.vision.calibio import SIM_CALIBRATION, load_camera
+from services.vision.frames import FrameError, decode_frame, frame_key
+from services.vision.sources import Frame, kind_of, open_source
+from wmr import keys
+from wmr.errors import ConfigError
+from wmr.messages import Pose, encode
+from wmr.vision.camera import Camera
+from wmr.vision.tracker import REFINEMENTS, MarkerTracker, Measurement, TrackerConfig
+
+log = logging.getLogger("wmr.vision")
+STATS_EVERY_S = 10.0
+CSV_COLUMNS = ("t", "x", "y", "theta", "marker_id", "quality")
+
+
+def add_tracker_args(p: argparse.ArgumentParser) -> None:
+    d = TrackerConfig()
+    p.add_argument("--dictionary", default=d.dictionary, help=f"ArUco dictionary (default {d.dictionary})")
+    p.add_argument("--marker-id", type=int, default=d.marker_id, help=f"the robot's marker id (default {d.marker_id})")
+    p.add_argument(
+        "--marker-size",
+        type=float,
+        default=d.marker_size,
+        help=f"side of the black square, m (default {d.marker_size})",
+    )
+    p.add_argument(
+        "--marker-height",
+        type=float,
+        default=d.marker_height,
+        help=f"height of the marker above the floor, m (default {d.marker_height})",
+    )
+    p.add_argument(
+        "--yaw-offset",
+        type=float,
+        default=0.0,
+        help="robot heading minus the marker's 'up' direction, rad (default 0: marker up = forward)",
+    )
+    p.add_argument(
+        "--refinement",
+        choices=sorted(REFINEMENTS),
+        default=d.refinement,
+        help=f"corner refinement (default {d.refinement}: line fit to the marker's border)",
+    )
+    p.add_argument("--no-roi", action="store_true", help="always search the whole frame")
+    p.add_argument(
+        "--max-speed",
+        type=float,
+        default=d.max_speed,
+        help=f"poses implying a faster motion are rejected as jumps, m/s (default {d.max_speed})",
+    )
+
+
+def tracker_config(a: argparse.Namespace) -> TrackerConfig:
+    return TrackerConfig(
+        dictionary=a.dictionary,
+        marker_id=a.marker_id,
+        marker_size=a.marker_size,
+        marker_height=a.marker_height,
+        yaw_offset=a.yaw_offset,
+        refinement=a.refinement,
+        roi=not a.no_roi,
+        max_speed=a.max_speed,
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="wmr vision",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="ArUco tracker: the pose of the robot's marker on the floor, from a camera, a recording "
+        "or the simulated camera.",
+        epilog=(
+            "examples:\n"
+            "  wmr vision                                   # simulated camera frames -> wmr/sim/pose\n"
+            "  wmr vision --source 0 --calibration cam.yaml # USB camera 0 -> wmr/<robot>/pose\n"
+            "  wmr vision --source run.mp4 --calibration cam.yaml --marker-id 3 --output poses.csv\n"
+            "\nkeys (below wmr/<robot>/): subscribes camera/frame (source zenoh), publishes pose (--pose-key)\n"
+            "csv columns: t, x, y, theta, marker_id, quality (x, y, theta empty and quality 0 when lost;\n"
+            "marker_id -1 when the marker was not seen)\n"
+        ),
+    )
+    p.add_argument(
+        "--source",
+        default="zenoh",
+        help="zenoh[:KEY] (default), a device number or /dev/videoN, a video file, a URL, or an image folder",
+    )
+    p.add_argument(
+        "--calibration",
+        default=SIM_CALIBRATION,
+        help="OpenCV YAML from `wmr calibrate` (default 'sim': the simulated camera at the frame's size)",
+    )
+    add_tracker_args(p)
+    p.add_argument("--output", metavar="CSV", help="write one row per frame; offline (no zenoh) unless --publish")
+    p.add_argument("--publish", action="store_true", help="with --output: publish poses as well")
+    p.add_argument("--pose-key", default="pose", help="key suffix the poses go to (default pose)")
+    p.add_argument("--fps", type=float, default=30.0, help="frame rate of an image folder (default 30)")
+    p.add_argument("--latency", type=float, default=0.0, help="capture-to-grab delay of a live source, s (default 0)")
+    p.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (default: no limit)")
+    p.add_argument("--threads", type=int, default=1, help="OpenCV worker threads (default 1)")
+    add_zenoh_args(p)
+    return p
+
+
+def _csv_row(m: Measurement) -> list[str]:
+    if m.lost:
+        return [f"{m.stamp:.6f}", "", "", "", str(m.marker_id), "0"]
+    return [f"{m.stamp:.6f}", f"{m.x:.6f}", f"{m.y:.6f}", f"{m.theta:.6f}", str(m.marker_id), f"{m.quality:.4f}"]
+
+
+class CsvOut:
+    def __init__(self, path: str) -> None:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.f: IO[str] = open(path, "w", newline="")  # noqa: SIM115 - closed in close()
+        except OSError as exc:
+            raise ConfigError(f"--output {path}: {exc.strerror}") from None
+        self.w = csv.writer(self.f)
+        self.w.writerow(CSV_COLUMNS)
+
+    def write(self, m: Measurement) -> None:
+        self.w.writerow(_csv_row(m))
+
+    def close(self) -> None:
+        self.f.close()
+
+
+class Tracking:
+    """The tracker plus what the service reports; builds the tracker at the first frame's size
+    when the calibration is the simulated camera."""
+
+    def __init__(self, calibration: str, cfg: TrackerConfig) -> None:
+        self.calibration = calibration
+        self.cfg = cfg
+        self.tracker: MarkerTracker | None = None
+        if calibration != SIM_CALIBRATION:
+            self.tracker = MarkerTracker(load_camera(calibration), cfg)
+
+    def process(self, img: NDArray[np.uint8] | None, stamp: float) -> Measurement:
+        if img is None:
+            t = self.tracker
+            if t is None:
+                return Measurement(stamp, 0.0, 0.0, 0.0, True, 0.0, -1, "unreadable frame")
+            return t._lost(stamp, "unreadable frame", -1)
+        h, w = img.shape[:2]
+        if self.calibration == SIM_CALIBRATION and (
+            self.tracker is None or (self.tracker.cam.width, self.tracker.cam.height) != (w, h)
+        ):
+            self.tracker = MarkerTracker(load_camera(SIM_CALIBRATION, w, h), self.cfg)
+        assert self.tracker is not None
+        return self.tracker.process(img, stamp)
+
+    @property
+    def counts(self) -> dict[str, int]:
+        return dict(self.tracker.counts) if self.tracker else {}
+
+    @property
+    def camera(self) -> Camera | None:
+        return self.tracker.cam if self.tracker else None
+
+
+def run_offline(a: argparse.Namespace, cfg: TrackerConfig) -> int:
+    src = open_source(a.source, a.fps, a.latency)
+    tracking = Tracking(a.calibration, cfg)
+    out = CsvOut(a.output)
+    n = lost = 0
+    reasons: dict[str, int] = {}
+    t0 = time.perf_counter()
+    warned = False
+    try:
+        for f in src.frames():
+            m = tracking.process(f.image, f.stamp)
+            if m.lost and m.reason.startswith("frame is") and not warned:
+                print(f"wmr vision: warning: {m.reason}", file=sys.stderr)
+                warned = True
+            out.write(m)
+            n += 1
+            if m.lost:
+                lost += 1
+                reasons[m.reason] = reasons.get(m.reason, 0) + 1
+            if a.max_frames and n >= a.max_frames:
+                break
+    except KeyboardInterrupt:
+        print("wmr vision: interrupted; the rows so far are kept", file=sys.stderr)
+    finally:
+        out.close()
+        src.close()
+    dt = time.perf_counter() - t0
+    why = ", ".join(f"{k}: {v}" for k, v in sorted(reasons.items()))
+    print(
+        f"{n} frames, {n - lost} poses, {lost} lost{f' ({why})' if why else ''}; "
+        f"{n / max(dt, 1e-9):.1f} frames/s; wrote {a.output}"
+    )
+    return 0
+
+
+@dataclass
+class Service:
+    """The live tracker on a zenoh node."""
+
+    node: Node
+    a: argparse.Namespace
+    tracking: Tracking
+    out: CsvOut | None = None
+    seq: int = 0
+    dropped: int = 0
+    bad: int = 0
+    latest: tuple[Any, float] | None = None  #: (payload bytes or Frame, arrival) waiting to be processed
+    wake: asyncio.Event = field(default_factory=asyncio.Event)
+    latencies: list[float] = field(default_factory=list)
+    published: int = 0
+    lost: int = 0
+    put: Callable[[bytes], None] | None = None
+
+    def offer(self, item: Any) -> None:
+        """On the loop: keep only the newest frame."""
+        if self.latest is not None:
+            self.dropped += 1
+        self.latest = (item, time.time())
+        self.wake.set()
+
+    def work(self, item: Any) -> Measurement | None:
+        """In a worker thread: decode (zenoh) and track one frame."""
+        if isinstance(item, Frame):
+            return self.tracking.process(item.image, item.stamp)
+        try:
+            header, img = decode_frame(item)
+        except FrameError as exc:
+            self.bad += 1
+            if self.bad <= 5 or self.bad % 1000 == 0:
+                log.warning("rejected frame (%d so far): %s", self.bad, exc)
+            return None
+        return self.tracking.process(img, header.stamp)
+
+    def publish(self, m: Measurement) -> None:
+        self.seq += 1
+        ok = all(math.isfinite(v) for v in (m.x, m.y, m.theta, m.quality)) and m.stamp >= 0
+        pose = Pose(
+            stamp=max(m.stamp, 0.0),
+            seq=self.seq,
+            x=m.x if ok else 0.0,
+            y=m.y if ok else 0.0,
+            theta=m.theta if ok else 0.0,
+            marker_lost=m.lost or not ok,
+            quality=min(max(m.quality, 0.0), 1.0) if ok else 0.0,
+            source="vision",
+        )
+        if self.put is not None:
+            self.put(encode(pose))
+        self.published += 1
+        self.lost += pose.marker_lost
+        self.latencies.append(time.time() - m.stamp)
+
+    async def run(self) -> None:
+        last_stats = time.monotonic()
+        n = 0
+        while True:
+            await self.wake.wait()
+            self.wake.clear()
+            if self.latest is None:
+                continue
+            item, _ = self.latest
+            self.latest = None
+            m = await asyncio.to_thread(self.work, item)
+            if m is None:
+                continue
+            self.publish(m)
+            if self.out is not None:
+                self.out.write(m)
+            n += 1
+            if self.a.max_frames and n >= self.a.max_frames:
+                return
+            now = time.monotonic()
+            if now - last_stats >= STATS_EVERY_S:
+                self.log_stats(now - last_stats)
+                last_stats = now
+
+    def log_stats(self, span: float) -> None:
+        lat = sorted(self.latencies) or [0.0]
+        c = self.tracking.counts
+        log.info(
+            "%.1f poses/s, %d lost, %d jumps rejected, %d frames dropped (busy), %d bad frames; "
+            "capture-to-publish latency median %.1f ms, max %.1f ms",
+            self.published / span,
+            self.lost,
+            c.get("jumps", 0),
+            self.dropped,
+            self.bad,
+            1000 * lat[len(lat) // 2],
+            1000 * lat[-1],
+        )
+        self.latencies.clear()
+        self.published = self.lost = 0
+
+
+def _pace(frames: Iterator[Frame], live: bool) -> Iterator[Frame]:
+    """A recording replayed in real time with epoch stamps (live sources pass through)."""
+    if live:
+        yield from frames
+        return
+    start = time.time()
+    for f in frames:
+        due = start + f.stamp
+        delay = due - time.time()
+        if delay > 0:
+            time.sleep(delay)
+        yield Frame(f.image, due, f.seq, f.name)
+
+
+async def serve_vision(node: Node, a: argparse.Namespace, cfg: TrackerConfig) -> None:
+    tracking = Tracking(a.calibration, cfg)
+    svc = Service(node, a, tracking, CsvOut(a.output) if a.output else None)
+    pose_key = f"{keys.PREFIX}/{node.robot}/{a.pose_key}"
+    pub = node.session.declare_publisher(
+        pose_key, encoding=zenoh.Encoding.APPLICATION_JSON, congestion_control=zenoh.CongestionControl.DROP
+    )
+    node._keep.append(pub)
+    svc.put = pub.put
+    stop_reader = threading.Event()
+    reader: threading.Thread | None = None
+    if kind_of(a.source) == "zenoh":
+        key = a.source.partition(":")[2] or frame_key(node.robot)
+
+        def on_sample(sample: zenoh.Sample) -> None:  # zenoh thread: hand over and return
+            node.hand_over(svc.offer, sample.payload.to_bytes())
+
+        node._keep.append(node.session.declare_subscriber(key, on_sample))
+        log.info("tracking %s id %d on frames from %s -> %s", cfg.dictionary, cfg.marker_id, key, pose_key)
+    else:
+        src = open_source(a.source, a.fps, a.latency)
+
+        def read() -> None:
+            try:
+                for f in _pace(src.frames(), src.live):
+                    if stop_reader.is_set():
+                        break
+                    node.hand_over(svc.offer, f)
+            finally:
+                src.close()
+                log.info("source %s: no more frames", a.source)
+
+        reader = threading.Thread(target=read, name="source", daemon=True)
+        reader.start()
+        log.info("tracking %s id %d on %s -> %s", cfg.dictionary, cfg.marker_id, a.source, pose_key)
+    try:
+        await svc.run()
+    finally:
+        stop_reader.set()
+        if svc.out is not None:
+            svc.out.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    try:
+        cfg = tracker_config(a)
+        cv2.setNumThreads(max(a.threads, 0))
+        if kind_of(a.source) != "zenoh":
+            open_source(a.source, a.fps, a.latency).close()  # an unreadable source fails here, clearly
+        if a.calibration != SIM_CALIBRATION:
+            MarkerTracker(load_camera(a.calibration), cfg)  # a bad calibration fails here
+        if a.output and not a.publish:
+            if kind_of(a.source) == "zenoh":
+                raise ConfigError(
+                    "--output without --publish runs offline: give a file, folder, device or URL "
+                    "as --source (or add --publish to track zenoh frames and write the CSV)"
+                )
+            return run_offline(a, cfg)
+        settings = zenoh_settings_from_args(a)
+    except ConfigError as exc:
+        print(f"wmr vision: error: {exc}", file=sys.stderr)
+        return 2
+
+    async def body(node: Node) -> None:
+        await serve_vision(node, a, cfg)
+
+    return run_service("vision", a.robot, settings, body, a.log_level)
