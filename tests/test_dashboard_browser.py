@@ -45,6 +45,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 playwright_sync = pytest.importorskip("playwright.sync_api")
 pytestmark = [
+    pytest.mark.xdist_group("processes"),
     pytest.mark.slow,
     pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no Chromium at {CHROMIUM}"),
 ]

@@ -24,6 +24,8 @@ from wmr import keys
 from wmr.messages import ControllerStatus, StartRequest, WheelCommand, WheelState, decode
 
 ROBOT = "stack"
+# Process-heavy tests share one xdist worker (Makefile: --dist loadgroup) so they never overlap.
+pytestmark = pytest.mark.xdist_group("processes")
 
 
 def spawn(*args: str, log: Path) -> subprocess.Popen[bytes]:
@@ -186,7 +188,11 @@ def test_kill_simulator_trips_the_deadman(stack: dict[str, Any]) -> None:
     first = min(ta for (ta, c) in tap.cmds if ta >= killed and c.reason == "deadman")
     # deadman_s (200 ms) after the last pose, which is at most one camera period before the kill.
     assert first - killed < 0.2 + 0.1, f"deadman after {1000 * (first - killed):.0f} ms"
-    assert any(s.state == "deadman" and "pose" in s.reason for s in tap.since(tap.status, killed))
+    wait_until(
+        lambda: any(s.state == "deadman" and "pose" in s.reason for s in tap.since(tap.status, killed)),
+        2.0,
+        "status saying deadman: no pose",
+    )
 
 
 def test_wmr_up_starts_supervises_and_stops(tmp_path: Path) -> None:

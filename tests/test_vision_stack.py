@@ -10,7 +10,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from services.vision.abtest import run_ab
+
+
+pytestmark = pytest.mark.xdist_group("processes")  # one worker for process-heavy tests
 
 
 def test_closed_loop_through_the_camera_tracks(tmp_path: Path) -> None:
