@@ -23,11 +23,14 @@ paper: $(STAMP)
 	$(BIN)/wmr campaign run experiments/paper.toml --out runs/paper --force
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -n 2
+	$(MAKE) -C firmware test
+	$(BIN)/python -m pytest -n 2 --dist loadgroup
 
 bench: $(STAMP)
 	$(BIN)/python bench/bench_core.py
 	$(BIN)/python bench/bench_live.py
+	$(BIN)/python bench/bench_serial.py
+	$(BIN)/python bench/bench_vision.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

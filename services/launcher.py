@@ -27,8 +27,13 @@ from services.runtime import DEFAULT_ROUTER, ZenohSettings, zenoh_config
 from wmr import keys
 from wmr.errors import ConfigError
 
-#: The simulated stack, in start order. Later issues add vision, motor_bridge and dashboard.
-SIM_STACK: tuple[str, ...] = ("simulator", "controller")
+#: The simulated stack, in start order (vision joins it in a later change). With both the
+#: simulator and motor_bridge in it, wheel commands take the hardware path: controller ->
+#: motor_bridge -> serial (a pty) -> the simulator's emulated microcontroller -> motors. Without
+#: motor_bridge (``--services simulator,controller``) the simulator takes wheels/cmd directly.
+SIM_STACK: tuple[str, ...] = ("simulator", "motor_bridge", "controller")
+#: What `wmr up` starts by default: the stack and the web dashboard.
+DEFAULT_SERVICES: tuple[str, ...] = (*SIM_STACK, "dashboard")
 DASHBOARD_URL = "http://127.0.0.1:8080"
 
 
@@ -49,13 +54,18 @@ class Child:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="wmr up",
-        description="Start a zenoh router and the simulated stack (simulator, controller); Ctrl-C stops all.",
+        description="Start a zenoh router and the simulated stack (simulator with an emulated wheel MCU on a pty, "
+        "motor_bridge, controller) and the dashboard; Ctrl-C stops all. --services simulator,controller skips the serial path.",
     )
     p.add_argument("--robot", default=os.environ.get("WMR_ROBOT", "sim"), help="robot name (default sim)")
     p.add_argument(
         "--listen", default=DEFAULT_ROUTER, help=f"router endpoint (default {DEFAULT_ROUTER}; loopback only)"
     )
-    p.add_argument("--services", default=",".join(SIM_STACK), help="comma-separated services to run")
+    p.add_argument(
+        "--services",
+        default=",".join(DEFAULT_SERVICES),
+        help=f"comma-separated services to run (default {','.join(DEFAULT_SERVICES)})",
+    )
     p.add_argument("--log-dir", default="runs/logs", help="folder for each service's log (default runs/logs)")
     p.add_argument("--config-dir", help="folder with <service>.toml config files passed to each service")
     p.add_argument("--no-status", action="store_true", help="do not draw the status lines")
@@ -83,8 +93,15 @@ class Supervisor:
         log_dir.mkdir(parents=True, exist_ok=True)
         names = [s.strip() for s in args.services.split(",") if s.strip()]
         self.children: dict[str, Child] = {}
+        serial = "simulator" in names and "motor_bridge" in names
+        #: where the simulator's emulated MCU puts a symlink to its pty, for the bridge
+        self.pty_link = (log_dir / f"{self.robot}.mcu-pty").resolve()
         for name in names:
             argv = [sys.executable, "-m", "wmr", name, "--robot", self.robot, "--connect", self.endpoint]
+            if name == "simulator" and serial:
+                argv += ["--serial", "--pty-link", str(self.pty_link)]
+            elif name == "motor_bridge":
+                argv += ["--port", str(self.pty_link)]
             if args.config_dir and (Path(args.config_dir) / f"{name}.toml").exists():
                 argv += ["--config", str(Path(args.config_dir) / f"{name}.toml")]
             self.children[name] = Child(name, argv, log_dir / f"{name}.log")
@@ -181,7 +198,8 @@ class Supervisor:
 
         sub = router.liveliness().declare_subscriber(keys.alive_key(self.robot, "*"), on_alive, history=True)
         print(f"zenoh router on {self.endpoint}; robot {self.robot!r}; logs in {self.args.log_dir}/")
-        print(f"dashboard: {DASHBOARD_URL} (not part of the stack yet)")
+        if "dashboard" in self.children:
+            print(f"dashboard: {DASHBOARD_URL}")
         print("`wmr status` shows the same from another terminal; Ctrl-C stops everything.")
         tasks = [asyncio.ensure_future(self.watch(c)) for c in self.children.values()]
         status = asyncio.ensure_future(self.show_status())

@@ -24,6 +24,8 @@ SAMPLES: dict[type[m.Message], m.Message] = {
     m.Reference: m.Reference(stamp=1.7e9, t_run=3.0, x=1.0, y=0.0, vx=0.0, vy=0.1, trajectory="circle"),
     m.ControllerStatus: m.ControllerStatus(stamp=1.7e9, state="running", e1=0.01, e2=-0.002, dhat1=0.02),
     m.SimTruth: m.SimTruth(stamp=1.7e9, t_sim=3.0, x=1.0, y=0.1, theta=0.2, right=1.0, left=1.1),
+    m.BridgeHealth: m.BridgeHealth(stamp=1.7e9, port="/dev/ttyACM0", state="connected", rtt_ms=0.4, reconnects=1),
+    m.UnplugSerial: m.UnplugSerial(seconds=1.0),
     m.StartRequest: m.StartRequest(trajectory="eight", trajectory_params={"omega": 0.2}, controller="nodob"),
     m.Empty: m.Empty(),
     m.SetGains: m.SetGains(params={"lambda1": 3.0}),

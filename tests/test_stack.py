@@ -199,6 +199,7 @@ def test_wmr_up_starts_supervises_and_stops(tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     up = subprocess.Popen(
         [sys.executable, "-m", "wmr", "up", "--robot", ROBOT, "--listen", endpoint, "--no-status",
+         "--services", "simulator,motor_bridge,controller",
          "--log-dir", str(tmp_path / "logs")],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )  # fmt: skip

@@ -14,7 +14,6 @@ import pytest
 
 from services.vision.abtest import run_ab
 
-
 pytestmark = pytest.mark.xdist_group("processes")  # one worker for process-heavy tests
 
 

@@ -27,17 +27,22 @@ class KeySpec:
 
 
 KEYS: tuple[KeySpec, ...] = (
-    KeySpec("pose", "pub", "simulator (vision on hardware)", "camera rate, 30 Hz default", m.Pose,
+    KeySpec("pose", "pub", "vision (or the simulator with --pose-hz > 0)", "camera rate, 30 Hz default", m.Pose,
             "pose of M, stamped at capture; marker_lost when not seen"),
     KeySpec("wheels/cmd", "pub", "controller", "once per pose while running, 10 Hz zeros otherwise",
             m.WheelCommand, "wheel-speed set-points"),
-    KeySpec("wheels/state", "pub", "simulator (motor_bridge on hardware)", "100 Hz", m.WheelState,
-            "measured wheel speeds, encoder angles, set-points and voltages"),
+    KeySpec("wheels/state", "pub", "motor_bridge (simulator without --serial)", "100 Hz (MCU feedback rate)",
+            m.WheelState, "measured wheel speeds, encoder angles, set-points and voltages"),
+    KeySpec("bridge/health", "pub", "motor_bridge", "2 Hz and on every link change", m.BridgeHealth,
+            "serial link: state, round-trip time, CRC errors, dropped frames, reconnects"),
     KeySpec("controller/status", "pub", "controller", "once per pose while running, 10 Hz otherwise",
             m.ControllerStatus, "e, e1 used, d_hat, state and why"),
     KeySpec("reference", "pub", "controller", "once per pose while running", m.Reference,
             "the desired point D at the pose's capture time"),
     KeySpec("sim/truth", "pub", "simulator", "100 Hz", m.SimTruth, "true pose, wheel speeds, slips, payload"),
+    KeySpec("camera/frame", "pub", "camera-sim (a camera driver on hardware)", "camera rate, 30 Hz default", None,
+            "a camera frame: one JSON header line (stamp, seq, width, height, encoding, source), newline, "
+            "image bytes (services/vision/frames.py)"),
     KeySpec("controller/start", "query", "controller", "on demand", m.StartRequest,
             "start a run: trajectory, controller and their parameters"),
     KeySpec("controller/stop", "query", "controller", "on demand", m.Empty, "stop the run, wheels to zero"),
@@ -51,6 +56,8 @@ KEYS: tuple[KeySpec, ...] = (
     KeySpec("sim/payload", "query", "simulator", "on demand", m.SetPayload, "payload carried from now on"),
     KeySpec("sim/disturbance", "query", "simulator", "on demand", m.SetDisturbance,
             "disturbance profile from now on"),
+    KeySpec("sim/unplug", "query", "simulator --serial", "on demand", m.UnplugSerial,
+            "unplug the emulated MCU's serial port for a while, then plug in a new one"),
     KeySpec("alive/<service>", "liveliness", "every service", "while the process lives", None,
             "liveliness token; gone within ~1 s of a crash"),
 )  # fmt: skip

@@ -67,7 +67,7 @@ class WheelState(Message, frozen=True):
     setpoint_left: RadPerS = 0.0
     voltage_right: Volts = 0.0
     voltage_left: Volts = 0.0
-    command_source: str = "none"  #: "command", "timeout" (zeroed), "estop", "none"
+    command_source: str = "none"  #: "command", "timeout" (zeroed), "estop", "watchdog" (MCU), "none"
 
 
 class Reference(Message, frozen=True):
@@ -122,6 +122,35 @@ class SimTruth(Message, frozen=True):
     disturbance: str = ""
 
 
+Millis = Annotated[float, Meta(ge=0, description="ms")]
+Count = Annotated[int, Meta(ge=0, description="count since the bridge started")]
+
+
+class BridgeHealth(Message, frozen=True):
+    """The serial link to the wheel microcontroller, as the motor bridge sees it."""
+
+    stamp: Stamp
+    seq: int = 0
+    port: str = ""  #: serial port name or URL
+    state: str = "connecting"  #: "connecting", "connected", "error" (see error)
+    error: str = ""  #: why the link is not up (empty while connected)
+    protocol_version: int = 0  #: the MCU's, from the handshake (0: none yet)
+    firmware: str = ""  #: the MCU's firmware name
+    rtt_ms: Millis = 0.0  #: newest PING -> PONG round trip
+    rtt_max_ms: Millis = 0.0  #: longest round trip since the previous health message
+    crc_errors: Count = 0  #: frames from the MCU rejected (COBS, CRC, length, type)
+    dropped_frames: Count = 0  #: frames from the MCU missed (sequence gaps)
+    mcu_crc_errors: int = 0  #: host frames the MCU rejected (its counter, mod 65536)
+    mcu_dropped: int = 0  #: host frames the MCU missed (its counter, mod 65536)
+    frames_rx: Count = 0
+    frames_tx: Count = 0
+    reconnects: Count = 0  #: times the link came back after a loss
+    watchdog_trips: Count = 0  #: MCU watchdog events (no command for its timeout)
+    mcu_errors: Count = 0  #: ERROR frames from the MCU
+    last_mcu_error: str = ""  #: the newest one, in words
+    command_source: str = "none"  #: what the bridge sends: "command", "timeout" (zeros), "estop", "none"
+
+
 # --- commands (queryable payloads) and their replies -----------------------------------------
 
 
@@ -165,6 +194,13 @@ class ResetPose(Message, frozen=True):
     theta: Radians = 0.0
 
 
+class UnplugSerial(Message, frozen=True):
+    """Unplug the emulated microcontroller's serial port for ``seconds``, then plug in a new one
+    (simulator --serial only; the reply comes after the replug)."""
+
+    seconds: Annotated[float, Meta(ge=0, le=60, description="s")] = 1.0
+
+
 class CommandReply(Message, frozen=True):
     """Every queryable answers with this."""
 
@@ -180,12 +216,14 @@ MESSAGES: tuple[type[Message], ...] = (
     Reference,
     ControllerStatus,
     SimTruth,
+    BridgeHealth,
     StartRequest,
     Empty,
     SetGains,
     SetPayload,
     SetDisturbance,
     ResetPose,
+    UnplugSerial,
     CommandReply,
 )
 

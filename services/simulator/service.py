@@ -4,7 +4,13 @@ One asyncio task wakes every ~2 ms and steps the plant (slip kinematics, wheel d
 motors and the wheel-speed PI of ``wmr.model``) by as many physics steps as the wall clock has
 moved on. Around that loop:
 
-* ``wheels/cmd`` in: set-points clamped to the robot's ``wheel_speed_limit``; a failsafe zeroes
+* ``--serial``: the wheels are driven as on the robot, by an emulated wheel microcontroller
+  (``services.motor_bridge.emulator``, the firmware's logic and PI) on a pseudo-terminal, run
+  inside this loop at the PI rate: its encoders count the wheel angles, its voltages drive the
+  motors. ``wmr motor_bridge --port <pty>`` talks to it; ``--pty-link PATH`` makes a symlink to
+  the pty there. The simulator then neither takes ``wheels/cmd`` nor publishes ``wheels/state``
+  (the bridge does, from the MCU's feedback); ``sim/unplug`` unplugs the pty for a while.
+* ``wheels/cmd`` in (without ``--serial``): set-points clamped to the robot's ``wheel_speed_limit``; a failsafe zeroes
   them when no valid command came for ``cmd_timeout_s`` or the controller's liveliness token
   disappears (``command_source = "timeout"``) until a fresh command arrives;
 * ``pose`` out at ``pose_hz``: what a ceiling camera would report, the true pose of M at the
@@ -38,6 +44,7 @@ from typing import Any
 
 import numpy as np
 
+from services.motor_bridge.emulator import Encoders, McuConfig, McuEmulator, PtyPort
 from services.runtime import (
     Node,
     add_zenoh_args,
@@ -61,11 +68,12 @@ from wmr.messages import (
     SetDisturbance,
     SetPayload,
     SimTruth,
+    UnplugSerial,
     WheelCommand,
     WheelState,
 )
 from wmr.model import PlantConsts, PlantState, advance, initial_state, plant_consts, slip_at
-from wmr.params import InnerLoopParams, MotorParams, Payload, PlantParams, RobotParams
+from wmr.params import InnerLoopParams, MotorParams, Payload, PlantParams, RobotParams, design_inner_loop
 from wmr.types import Pose as PlantPose
 
 log = logging.getLogger("wmr.simulator")
@@ -96,6 +104,11 @@ class SimulatorConfig:
     theta0: float = math.pi / 2  #: rad
     seed: int = 0  #: seed of the camera noise
     controller_service: str = "controller"  #: whose liveliness token ``alive/<name>`` is watched
+    serial: bool = False  #: wheels driven by an emulated MCU on a pty (see module doc)
+    pty_link: str = ""  #: with serial: symlink to the pty's slave made here
+    mcu_baud: int = 115200  #: the emulated MCU's UART baud rate
+    mcu_ticks_per_rev: int = 76600  #: encoder counts per wheel revolution
+    mcu_feedback_hz: int = 100  #: the MCU's feedback rate
     robot: RobotParams = field(default_factory=RobotParams)
     motor: MotorParams = field(default_factory=MotorParams)
     inner_loop: InnerLoopParams = field(default_factory=InnerLoopParams)
@@ -110,6 +123,10 @@ class SimulatorConfig:
         for name in ("pose_hz", "state_hz"):
             if getattr(self, name) > self.physics_hz:
                 raise ConfigError(f"{name} ({getattr(self, name)}) cannot exceed physics_hz ({self.physics_hz})")
+        for name in ("mcu_baud", "mcu_ticks_per_rev", "mcu_feedback_hz"):
+            require_positive(name, getattr(self, name))
+        if self.serial and (self.inner_loop.rate_hz % self.mcu_feedback_hz or self.mcu_feedback_hz > 1000):
+            raise ConfigError(f"mcu_feedback_hz ({self.mcu_feedback_hz}) must divide inner_loop rate_hz")
         if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
             raise ConfigError(f"seed must be a whole number >= 0, got {self.seed!r}")
         if not isinstance(self.disturbance, str) or not self.disturbance:
@@ -150,6 +167,11 @@ SCALARS: dict[str, tuple[type, str, str]] = {
     "theta0": (float, "--theta0", "initial heading, rad"),
     "seed": (int, "--seed", "seed of the camera noise"),
     "controller_service": (str, "--controller-service", "service whose liveliness token is watched"),
+    "serial": (bool, "--serial", "drive the wheels through an emulated MCU on a pty (for wmr motor_bridge)"),
+    "pty_link": (str, "--pty-link", "with --serial: make a symlink to the pty at this path"),
+    "mcu_baud": (int, "--mcu-baud", "with --serial: the emulated MCU's baud rate"),
+    "mcu_ticks_per_rev": (int, "--mcu-ticks-per-rev", "with --serial: encoder counts per wheel revolution"),
+    "mcu_feedback_hz": (int, "--mcu-feedback-hz", "with --serial: the MCU's feedback rate, Hz"),
 }
 #: Tables of the config file that hold the core's parameter dataclasses.
 TABLES: dict[str, type] = {"robot": RobotParams, "motor": MotorParams, "inner_loop": InnerLoopParams}
@@ -161,6 +183,12 @@ def env_name(field_name: str) -> str:
 
 def _coerce(name: str, kind: type, value: Any, where: str) -> Any:
     """``value`` as ``kind`` or a ConfigError naming ``name`` and where it came from."""
+    if kind is bool:
+        if isinstance(value, str) and value.lower() in ("1", "true", "yes", "on", "0", "false", "no", "off"):
+            return value.lower() in ("1", "true", "yes", "on")
+        if not isinstance(value, bool):
+            raise ConfigError(f"{name} ({where}) must be true or false, got {value!r}")
+        return value
     if kind is str:
         if not isinstance(value, str):
             raise ConfigError(f"{name} ({where}) must be a string, got {value!r}")
@@ -262,6 +290,10 @@ def build_parser() -> argparse.ArgumentParser:
     defaults = SimulatorConfig()
     for name, (kind, flag, text) in SCALARS.items():
         default = getattr(defaults, name)
+        if kind is bool:
+            p.add_argument(flag, dest=name, action="store_const", const=True, default=None,
+                           help=f"{text} (default off; env {env_name(name)})")  # fmt: skip
+            continue
         shown = "pi/2" if name == "theta0" else f"{default:g}" if isinstance(default, float) else str(default)
         p.add_argument(
             flag,
@@ -334,6 +366,8 @@ def _guarded(fn: Callable[[Any, Any], CommandReply]) -> Callable[[Any, Any], Com
 class Simulator:
     """The plant, its clock and its I/O. Every method runs on the event loop, so nothing races."""
 
+    state: PlantState
+
     def __init__(self, node: Node, cfg: SimulatorConfig) -> None:
         self.node = node
         self.cfg = cfg
@@ -366,15 +400,88 @@ class Simulator:
         self._stats_at = (time.monotonic(), time.process_time())
         self.key_cmd = node.key("wheels/cmd")
         self.put_pose = node.publisher("pose")
-        self.put_state = node.publisher("wheels/state")
+        self.put_state = None if cfg.serial else node.publisher("wheels/state")
         self.put_truth = node.publisher("sim/truth")
+        self.mcu: McuEmulator | None = None
+        self.port: PtyPort | None = None
+        if cfg.serial:
+            self._make_mcu()
         self.restart(PlantPose(cfg.x0, cfg.y0, cfg.theta0))
+
+    # --- the emulated microcontroller (serial mode) ---
+
+    def _make_mcu(self) -> None:
+        cfg, plant = self.cfg, self.plant
+        kp, ki = design_inner_loop(plant.robot.with_payload(plant.payload), plant.motor, plant.inner_loop)
+        self.mcu = McuEmulator(
+            McuConfig(
+                pid_hz=round(plant.inner_loop.rate_hz), feedback_hz=cfg.mcu_feedback_hz,
+                ticks_per_rev=cfg.mcu_ticks_per_rev, kp=kp, ki=ki, u_max=plant.motor.u_max,
+                u_supply=plant.motor.u_max, speed_limit=cfg.robot.wheel_speed_limit, firmware=b"wmr-sim",
+            )
+        )  # fmt: skip
+        self.encoders = Encoders(cfg.mcu_ticks_per_rev)
+        self.mcu_every = self.consts.pi_every
+        self.next_mcu_step = 0
+        self.port = PtyPort(cfg.pty_link or None, cfg.mcu_baud)
+        path = self.port.open()
+        log.info("emulated MCU on %s%s at %d baud", path, f" (link {cfg.pty_link})" if cfg.pty_link else "",
+                 cfg.mcu_baud)  # fmt: skip
+
+    def _mcu_step(self, step: int) -> None:
+        """One PID period of the MCU at physics step ``step``: encoders in, voltages out."""
+        assert self.mcu is not None
+        s = self.state
+        u_r, u_l = self.mcu.control(*self.encoders.ticks(s.phi_r, s.phi_l))
+        # advance() with kp = ki = 0 applies its integrator as the voltage: the MCU's, held.
+        self.state = s._replace(int_r=u_r, int_l=u_l, u_r=u_r, u_l=u_l)
+        self.next_mcu_step = step + self.mcu_every
+
+    def _flush_serial(self) -> None:
+        if self.mcu is not None and self.mcu.out:
+            data = self.mcu.take_output()
+            if self.port is not None:
+                self.port.write(data)
+
+    def on_serial(self) -> None:
+        """Bytes from the host: handled at the MCU's present (the plant brought up to now first)."""
+        if self.port is not None and self.mcu is not None:
+            self.tick()  # reads the port first, then brings the plant up to now
+
+    def _watch_serial(self, on: bool) -> None:
+        if self.port is None or not self.port.is_open:
+            return
+        loop = asyncio.get_running_loop()
+        if on:
+            loop.add_reader(self.port.master, self.on_serial)
+        else:
+            loop.remove_reader(self.port.master)
+
+    async def on_unplug(self, req: UnplugSerial) -> CommandReply:
+        if self.port is None:
+            return CommandReply(ok=False, error="the simulator runs without --serial: no serial port to unplug")
+        if not self.port.is_open:
+            return CommandReply(ok=False, error="the serial port is already unplugged")
+        self._watch_serial(False)
+        self.port.close()
+        log.warning("serial port unplugged for %.2f s", req.seconds)
+        unplugged = time.time()
+        await asyncio.sleep(req.seconds)
+        path = self.port.open()
+        self._watch_serial(True)
+        log.info("serial port plugged in again: %s", path)
+        return CommandReply(ok=True, detail={"unplugged_at": unplugged, "replugged_at": time.time(), "path": path})
 
     # --- time and plant ---
 
     def restart(self, pose: PlantPose) -> None:
         """The robot at rest at ``pose``, integrators cleared, simulated time 0 from now."""
-        self.state: PlantState = initial_state(pose)
+        old = getattr(self, "state", None)
+        self.state = initial_state(pose)
+        if self.mcu is not None:  # the MCU lives on: its encoder counts carry on from where they were
+            if old is not None:
+                self.encoders.rebase(old.phi_r, old.phi_l, 0.0, 0.0)
+            self.next_mcu_step = 0
         self.origin = time.monotonic()  #: monotonic time of physics step 0
         self.pose_k = self.state_k = 0
         self.next_pose_step = self.next_state_step = 0
@@ -390,7 +497,10 @@ class Simulator:
         if c is None:
             if len(self._consts) >= 32:  # many sim/payload values: keep the cache small
                 self._consts.clear()
-            c = self._consts[total_kg] = plant_consts(self.plant, total_kg - self.cfg.load_kg)
+            c = plant_consts(self.plant, total_kg - self.cfg.load_kg)
+            if self.cfg.serial:  # the MCU's voltages drive the motors (see _mcu_step)
+                c = c._replace(kp=0.0, ki=0.0)
+            self._consts[total_kg] = c
         return c
 
     def _update_payload(self) -> None:
@@ -409,6 +519,12 @@ class Simulator:
         self.max_tick_gap = max(self.max_tick_gap, now - self.last_tick)
         self.last_tick = now
         self._failsafe(now)
+        if self.port is not None and self.mcu is not None:
+            # Host bytes first, at the MCU's present: after a stall they count as having come
+            # in time (as they would have on the real board), not after the catch-up.
+            data = self.port.read()
+            if data:
+                self.mcu.receive(data)
         target = math.floor((now - self.origin) * self.hz + 1e-9)
         behind = target - self.state.step
         if behind > self.max_lag_steps:
@@ -427,9 +543,13 @@ class Simulator:
                 self._capture(now, epoch)
             if step >= self.next_state_step:
                 self._publish_state(now, epoch)
+            if self.mcu is not None and step >= self.next_mcu_step:
+                self._mcu_step(step)
             if step >= target:
                 break
             end = min(target, self.next_pose_step, self.next_state_step, self.grid_start + self.grid_n)
+            if self.mcu is not None:
+                end = min(end, self.next_mcu_step)
             good = self.state
             try:
                 self.state = advance(
@@ -445,6 +565,7 @@ class Simulator:
                 self._refill_grid(self.state.step)
         while self.pending and self.pending[0][0] <= now:
             self.put_pose(self.pending.popleft()[1])
+        self._flush_serial()
         if now - self._stats_at[0] >= STATS_EVERY_S:
             self._log_stats(now)
 
@@ -491,19 +612,24 @@ class Simulator:
         self.state_seq += 1
         self.state_k += 1
         self.next_state_step = round(self.state_k * self.hz / self.cfg.state_hz)
-        self.put_state(
-            WheelState(
-                stamp=stamp, seq=self.state_seq, right=s.w_r, left=s.w_l, angle_right=s.phi_r, angle_left=s.phi_l,
-                setpoint_right=self.sp_r, setpoint_left=self.sp_l, voltage_right=s.u_r, voltage_left=s.u_l,
-                command_source=self.source,
-            )
-        )  # fmt: skip
+        if self.put_state is not None:
+            self._put_wheels(stamp, s)
         slip = slip_at(self.profile, t, s.w_r, s.w_l, c.r)
         self.put_truth(
             SimTruth(
                 stamp=stamp, t_sim=t, x=s.x, y=s.y, theta=s.theta, right=s.w_r, left=s.w_l,
                 gamma_dot_right=slip.gd_r, gamma_dot_left=slip.gd_l, eta_dot=slip.eta_dot,
                 payload_kg=self.total_payload, disturbance=self.profile.name,
+            )
+        )  # fmt: skip
+
+    def _put_wheels(self, stamp: float, s: PlantState) -> None:
+        assert self.put_state is not None
+        self.put_state(
+            WheelState(
+                stamp=stamp, seq=self.state_seq, right=s.w_r, left=s.w_l, angle_right=s.phi_r, angle_left=s.phi_l,
+                setpoint_right=self.sp_r, setpoint_left=self.sp_l, voltage_right=s.u_r, voltage_left=s.u_l,
+                command_source=self.source,
             )
         )  # fmt: skip
 
@@ -531,7 +657,7 @@ class Simulator:
         self.last_cmd = -math.inf
 
     def _failsafe(self, now: float) -> None:
-        if self.source in ("command", "estop") and now - self.last_cmd > self.cfg.cmd_timeout_s:
+        if self.mcu is None and self.source in ("command", "estop") and now - self.last_cmd > self.cfg.cmd_timeout_s:
             log.warning("no wheel command for %.2f s: set-points to zero", self.cfg.cmd_timeout_s)
             self._zero("timeout")
 
@@ -612,25 +738,34 @@ class Simulator:
     def declare(self) -> None:
         """Take commands, answer queries and watch the controller (outputs exist from __init__)."""
         n = self.node
-        n.subscribe("wheels/cmd", WheelCommand, self.on_command)
+        if self.mcu is None:
+            n.subscribe("wheels/cmd", WheelCommand, self.on_command)
         n.queryable("sim/reset", ResetPose, self.on_reset)
         n.queryable("sim/payload", SetPayload, self.on_payload)
         n.queryable("sim/disturbance", SetDisturbance, self.on_disturbance)
+        n.queryable("sim/unplug", UnplugSerial, self.on_unplug)
         n.refuse_unknown("sim")
-        n.watch_liveliness(keys.alive_key(n.robot, self.cfg.controller_service), self.on_liveliness)
+        if self.mcu is None:
+            n.watch_liveliness(keys.alive_key(n.robot, self.cfg.controller_service), self.on_liveliness)
 
     async def run(self) -> None:
         """Tick every TICK_S until cancelled (simulated time starts at 0 here)."""
         self.restart(PlantPose(self.cfg.x0, self.cfg.y0, self.cfg.theta0))
         next_wake = time.monotonic()
-        while True:
-            self.tick()
-            next_wake += TICK_S
-            delay = next_wake - time.monotonic()
-            if delay < 0.0:  # late: do not try to make up wake-ups
-                next_wake = time.monotonic()
-                delay = 0.0
-            await asyncio.sleep(delay)
+        self._watch_serial(True)
+        try:
+            while True:
+                self.tick()
+                next_wake += TICK_S
+                delay = next_wake - time.monotonic()
+                if delay < 0.0:  # late: do not try to make up wake-ups
+                    next_wake = time.monotonic()
+                    delay = 0.0
+                await asyncio.sleep(delay)
+        finally:
+            if self.port is not None:
+                self._watch_serial(False)
+                self.port.close()
 
 
 async def simulator(node: Node, cfg: SimulatorConfig) -> None:

@@ -1,0 +1,110 @@
+// wmr-dob reference firmware for an Arduino-class board (ATmega328P Uno/Nano, or a Mega).
+//
+// Two geared DC motors on H-bridges (PWM + direction pins), two quadrature encoders (channel
+// A on an external-interrupt pin, decoded x2), the wheel-speed PI at 1 kHz, the wmr serial
+// protocol v1 over the USB serial port at 115200 baud and the command watchdog. All the logic
+// is in src/mcu_core.* (compiled and unit-tested on the host: `make -C firmware test`); this
+// file only connects it to the pins.
+//
+// Build: Arduino IDE or `arduino-cli compile --fqbn arduino:avr:uno firmware/wmr_dob_fw`.
+#include <Arduino.h>
+
+#include "src/mcu_core.h"
+
+// --- wiring (change to match your board) --------------------------------------------------
+const uint8_t PIN_ENC_R_A = 2, PIN_ENC_R_B = 4;  // right encoder (A on INT0)
+const uint8_t PIN_ENC_L_A = 3, PIN_ENC_L_B = 5;  // left encoder (A on INT1)
+const uint8_t PIN_PWM_R = 9, PIN_DIR_R = 7;      // right H-bridge
+const uint8_t PIN_PWM_L = 10, PIN_DIR_L = 8;     // left H-bridge
+const float SUPPLY_V = 12.0f;                    // H-bridge supply
+const uint32_t ENCODER_CPR = 500, GEAR_X100 = 3830;  // counts per motor revolution, gear ratio x 100
+const int8_t DIR_R = 1, DIR_L = -1;              // +1 / -1: which way is forward for each wheel
+
+volatile int32_t g_ticks_r = 0, g_ticks_l = 0;
+
+void isr_right() {  // x2 decoding: every edge of A, direction from B
+  bool a = digitalRead(PIN_ENC_R_A), b = digitalRead(PIN_ENC_R_B);
+  g_ticks_r += (a == b) ? DIR_R : -DIR_R;
+}
+void isr_left() {
+  bool a = digitalRead(PIN_ENC_L_A), b = digitalRead(PIN_ENC_L_B);
+  g_ticks_l += (a == b) ? DIR_L : -DIR_L;
+}
+
+// Bytes to the host go through a ring buffer drained without blocking, so a feedback frame
+// never stalls the 1 kHz loop (the AVR core's own TX buffer is only 64 bytes).
+class BoardHal : public wmr::Hal {
+ public:
+  void write(const uint8_t* data, size_t n) override {
+    for (size_t i = 0; i < n; ++i) {
+      uint8_t next = static_cast<uint8_t>(head_ + 1);
+      if (next == tail_) { ++tx_overruns; return; }  // full: drop the rest of this frame
+      buf_[head_] = data[i];
+      head_ = next;
+    }
+  }
+  void drain() {
+    int room = Serial.availableForWrite();
+    while (room-- > 0 && tail_ != head_) Serial.write(buf_[tail_++]);
+  }
+  void set_volts(float right, float left) override {
+    drive(PIN_PWM_R, PIN_DIR_R, right * DIR_R);
+    drive(PIN_PWM_L, PIN_DIR_L, left * DIR_L);
+  }
+  void read_ticks(int32_t& right, int32_t& left) override {
+    noInterrupts();
+    right = g_ticks_r;
+    left = g_ticks_l;
+    interrupts();
+  }
+  uint32_t tx_overruns = 0;
+
+ private:
+  static void drive(uint8_t pwm, uint8_t dir, float volts) {
+    float duty = volts / SUPPLY_V;
+    if (duty > 1.0f) duty = 1.0f;
+    if (duty < -1.0f) duty = -1.0f;
+    digitalWrite(dir, duty >= 0.0f ? HIGH : LOW);
+    analogWrite(pwm, static_cast<int>(fabsf(duty) * 255.0f + 0.5f));
+  }
+  uint8_t buf_[256];
+  volatile uint8_t head_ = 0, tail_ = 0;
+};
+
+BoardHal hal;
+wmr::McuConfig make_config() {
+  wmr::McuConfig c;
+  c.ticks_per_rev = ENCODER_CPR * 2 * GEAR_X100 / 100;
+  c.u_supply = SUPPLY_V;
+  c.u_max = SUPPLY_V;
+  return c;
+}
+wmr::McuCore core(hal, make_config());
+uint32_t next_tick_us;
+const uint32_t PERIOD_US = 1000;  // 1 kHz PI
+
+void setup() {
+  pinMode(PIN_ENC_R_A, INPUT_PULLUP); pinMode(PIN_ENC_R_B, INPUT_PULLUP);
+  pinMode(PIN_ENC_L_A, INPUT_PULLUP); pinMode(PIN_ENC_L_B, INPUT_PULLUP);
+  pinMode(PIN_PWM_R, OUTPUT); pinMode(PIN_DIR_R, OUTPUT);
+  pinMode(PIN_PWM_L, OUTPUT); pinMode(PIN_DIR_L, OUTPUT);
+  hal.set_volts(0.0f, 0.0f);
+  attachInterrupt(digitalPinToInterrupt(PIN_ENC_R_A), isr_right, CHANGE);
+  attachInterrupt(digitalPinToInterrupt(PIN_ENC_L_A), isr_left, CHANGE);
+  Serial.begin(115200);
+  next_tick_us = micros();
+}
+
+void loop() {
+  uint8_t chunk[32];
+  size_t n = 0;
+  while (Serial.available() && n < sizeof chunk) chunk[n++] = static_cast<uint8_t>(Serial.read());
+  if (n) core.receive(chunk, n, micros());
+  uint32_t now = micros();
+  if (static_cast<int32_t>(now - next_tick_us) >= 0) {  // fixed rate, no drift
+    next_tick_us += PERIOD_US;
+    if (static_cast<int32_t>(now - next_tick_us) > 10 * static_cast<int32_t>(PERIOD_US)) next_tick_us = now;
+    core.control(now);
+  }
+  hal.drain();
+}

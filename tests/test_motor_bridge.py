@@ -1,0 +1,376 @@
+"""The motor bridge and the emulated microcontroller: real ptys, real zenoh on loopback, real
+processes. Timing asserts only where the issue sets a number, each with a margin."""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import msgspec
+import pytest
+import zenoh
+
+from services.motor_bridge.emulator import McuConfig, McuEmulator, PtyPort
+from services.motor_bridge.link import SerialLink
+from services.runtime import query_sync
+from wmr import keys
+from wmr import protocol as p
+from wmr.messages import (
+    BridgeHealth,
+    ControllerStatus,
+    Empty,
+    StartRequest,
+    UnplugSerial,
+    WheelCommand,
+    WheelState,
+    decode,
+    encode,
+)
+
+ROBOT = "mb"
+PY = sys.executable
+
+
+# --- the MCU's logic, in MCU time ----------------------------------------------------------------
+
+
+def frames(mcu: McuEmulator) -> list[p.Msg]:
+    return [f.msg for f in p.Decoder().feed(mcu.take_output()) if isinstance(f.msg, p.Msg)]
+
+
+def test_emulator_watchdog_zeroes_the_motors_at_the_timeout() -> None:
+    mcu = McuEmulator(McuConfig())
+    assert mcu.control(0, 0) == (0.0, 0.0) and mcu.wd  # no command yet: motors at zero
+    mcu.receive(p.encode(p.SetSpeed(5.0, 5.0), 0))
+    t_cmd = mcu.t_us
+    u = mcu.control(0, 0)
+    assert u[0] > 0 and u[1] > 0
+    frames(mcu)
+    while (mcu.t_us - t_cmd) < 250_000 - 1000:
+        assert mcu.control(0, 0) != (0.0, 0.0)
+    assert not mcu.wd
+    assert mcu.control(0, 0) == (0.0, 0.0)  # 250 ms after the command
+    assert mcu.wd and mcu.sp_r == 0.0
+    out = frames(mcu)
+    assert p.Error(p.E_WATCHDOG, 0, 0, 250) in out
+    fb = [m for m in out if isinstance(m, p.Feedback)]
+    for _ in range(10):
+        mcu.control(0, 0)
+    fb = [m for m in frames(mcu) if isinstance(m, p.Feedback)]
+    assert fb and all(m.flags & p.F_WATCHDOG and m.volts_right == 0.0 for m in fb)
+    mcu.receive(p.encode(p.SetSpeed(1.0, 1.0), 1))  # a fresh command resumes
+    assert mcu.control(0, 0)[0] > 0 and not mcu.wd
+
+
+def test_emulator_estop_clear_gains_ping_and_errors() -> None:
+    mcu = McuEmulator(McuConfig(speed_limit=10.0))
+    mcu.receive(p.encode(p.Hello(), 0) + p.encode(p.SetSpeed(50.0, -3.0), 1))
+    (hello,) = frames(mcu)
+    assert isinstance(hello, p.HelloReply) and hello.version == p.VERSION and hello.accepted == 1
+    assert (mcu.sp_r, mcu.sp_l) == (10.0, -3.0)  # clamped to the speed limit
+    mcu.control(0, 0)
+    mcu.receive(p.encode(p.Estop(), 2))
+    assert (mcu.u_r, mcu.u_l) == (0.0, 0.0)  # at once, not at the next PID period
+    out = frames(mcu)
+    assert p.Ack(p.Estop.TYPE, 2, p.OK) in out
+    assert any(isinstance(m, p.Feedback) and m.flags & p.F_ESTOP for m in out)
+    mcu.receive(p.encode(p.SetSpeed(2.0, 2.0), 3))
+    assert mcu.control(0, 0) == (0.0, 0.0)
+    mcu.receive(p.encode(p.Clear(), 4) + p.encode(p.SetSpeed(2.0, 2.0), 5))
+    assert mcu.control(0, 0)[0] > 0
+    frames(mcu)
+    mcu.receive(p.encode(p.SetGains(1.0, 2.0, 0.5, 12.0, 10.0), 6) + p.encode(p.SetGains(1.0, 2.0, 0.0, 6.0, 4.0), 7))
+    mcu.receive(p.encode(p.GetGains(), 8) + p.encode(p.Ping(77), 9) + p.encode(p.SetSpeed(math.nan, 0.0), 10))
+    mcu.receive(p.encode(p.SetWatchdog(5), 11) + p.encode(p.Pong(1, 2), 12))
+    out = frames(mcu)
+    assert out[0] == p.Ack(p.SetGains.TYPE, 6, p.E_BAD_VALUE)  # kd must be 0
+    assert out[1] == p.Ack(p.SetGains.TYPE, 7, p.OK)
+    assert out[2] == p.Gains(1.0, 2.0, 0.0, 6.0, 4.0)
+    assert isinstance(out[3], p.Pong) and out[3].token == 77
+    assert out[4] == p.Error(p.E_BAD_VALUE, p.SetSpeed.TYPE, 10, 0)
+    assert out[5] == p.Ack(p.SetWatchdog.TYPE, 11, p.E_BAD_VALUE)
+    assert out[6] == p.Error(p.E_UNKNOWN_TYPE, p.Pong.TYPE, 12, 0)
+    assert mcu.sp_r == 2.0  # the NaN was not applied
+    mcu.receive(p.encode(p.Ping(1), 20))  # 13..19 never came
+    assert mcu.rx_seq.dropped == 7
+
+
+# --- the emulator on a pty, the link, the command line -------------------------------------------
+
+
+class Emulator:
+    """``python -m services.motor_bridge.emulator`` as a process; ``link`` is its pty's symlink."""
+
+    def __init__(self, folder: Path, *args: str) -> None:
+        self.link = folder / f"mcu-{time.monotonic_ns()}"
+        self.proc = subprocess.Popen(
+            [PY, "-m", "services.motor_bridge.emulator", "--pty-link", str(self.link), *args],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        )  # fmt: skip
+        assert self.proc.stdout is not None
+        self.path = self.proc.stdout.readline().strip()
+        assert self.path.startswith("/dev/"), self.path
+
+    def stop(self) -> None:
+        self.proc.terminate()
+        self.proc.wait(5)
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+
+
+@pytest.fixture
+def emulator(tmp_path: Path) -> Iterator[Emulator]:
+    e = Emulator(tmp_path)
+    try:
+        yield e
+    finally:
+        e.stop()
+
+
+def probe(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([PY, "-m", "wmr", "motor_bridge", "--probe", *args], capture_output=True, text=True,
+                          timeout=30)  # fmt: skip
+
+
+def test_probe_names_a_missing_port_a_wrong_baud_and_another_version(tmp_path: Path, emulator: Emulator) -> None:
+    ok = probe("--port", str(emulator.link))
+    assert ok.returncode == 0, ok.stderr
+    assert "protocol v1" in ok.stdout and "round trip" in ok.stdout
+    missing = probe("--port", str(tmp_path / "ttyNOPE"))
+    assert missing.returncode == 2
+    assert "does not exist" in missing.stderr and "Traceback" not in missing.stderr
+    baud = probe("--port", str(emulator.link), "--baud", "57600")
+    assert baud.returncode == 2 and "wrong --baud" in baud.stderr, baud.stderr
+    v2 = Emulator(tmp_path, "--protocol-version", "2")
+    try:
+        other = probe("--port", str(v2.link))
+    finally:
+        v2.stop()
+    assert other.returncode == 2 and "protocol v2" in other.stderr and "v1" in other.stderr, other.stderr
+    assert not v2.link.exists()  # the emulator removes its link when it stops
+
+
+def test_watchdog_over_the_pty_when_the_host_goes_silent(emulator: Emulator) -> None:
+    link = SerialLink(str(emulator.link))
+    link.open()
+    got: list[tuple[float, p.Msg]] = []
+    try:
+        last_seq = -1
+        for _ in range(25):  # 50 Hz for 0.5 s
+            last_seq = link.send(p.SetSpeed(3.0, 3.0))
+            got += [(time.monotonic(), f.msg) for f in link.read() if isinstance(f.msg, p.Msg)]
+            time.sleep(0.02)
+        silent_at = time.monotonic()
+        while time.monotonic() < silent_at + 0.8:
+            got += [(time.monotonic(), f.msg) for f in link.read() if isinstance(f.msg, p.Msg)]
+    finally:
+        link.close()
+    fbs = [m for _, m in got if isinstance(m, p.Feedback)]
+    first_ack = next(m for m in fbs if m.ack_seq == last_seq)  # the last command came <= 10 ms before it
+    tripped = [m for m in fbs if m.flags & p.F_WATCHDOG and m.t_us > first_ack.t_us]
+    running = [m for m in fbs if first_ack.t_us <= m.t_us < tripped[0].t_us] if tripped else []
+    assert running and all(m.volts_right != 0.0 for m in running)
+    assert tripped and tripped[0].volts_right == 0.0 and tripped[0].volts_left == 0.0
+    # in MCU time: zero at the watchdog timeout after the last command (the first tripped
+    # feedback comes within one 10 ms feedback period of the trip)
+    zeroed_ms = (tripped[0].t_us - first_ack.t_us) / 1000
+    when = [t for t, m in got if isinstance(m, p.Error) and m.code == p.E_WATCHDOG]
+    print(
+        f"watchdog: motors zero {zeroed_ms:.0f} ms (MCU time, +-10 ms) after the last command; "
+        f"ERROR seen {1000 * (when[0] - silent_at) if when else -1:.0f} ms after the host went silent"
+    )
+    assert 250 - 10 <= zeroed_ms <= 250 + 10
+    assert when and 0.15 < when[0] - silent_at < 0.25 + 0.25  # host clock, with margin for a loaded machine
+
+
+def test_pty_unplug_makes_reads_fail_and_the_link_disappear(tmp_path: Path) -> None:
+    port = PtyPort(str(tmp_path / "link"))
+    port.open()
+    link = SerialLink(str(tmp_path / "link"))
+    import serial
+
+    link.ser = serial.serial_for_url(str(tmp_path / "link"), baudrate=115200, timeout=0.05)
+    port.write(b"abc")
+    assert port.read() == b""
+    port.close()
+    assert not (tmp_path / "link").exists()
+    with pytest.raises(Exception, match="gone"):
+        for _ in range(5):
+            link.read()
+    link.close()
+
+
+# --- the bridge as a process, against the emulator ---------------------------------------------
+
+
+def spawn(args: list[str], log: Path) -> subprocess.Popen[bytes]:
+    with open(log, "ab") as out:
+        return subprocess.Popen([PY, "-m", "wmr", *args], stdout=out, stderr=out, stdin=subprocess.DEVNULL,
+                                env={**os.environ, "PYTHONUNBUFFERED": "1"})  # fmt: skip
+
+
+def stop(proc: subprocess.Popen[bytes]) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+class Tap:
+    def __init__(self, session: zenoh.Session, robot: str = ROBOT) -> None:
+        self.lock = threading.Lock()
+        self.items: dict[str, list[tuple[float, Any]]] = {}
+        self.subs = [
+            self._sub(session, robot, s, t)
+            for s, t in (("wheels/state", WheelState), ("bridge/health", BridgeHealth), ("wheels/cmd", WheelCommand),
+                         ("controller/status", ControllerStatus))
+        ]  # fmt: skip
+
+    def _sub(self, session: zenoh.Session, robot: str, suffix: str, kind: type) -> Any:
+        bucket = self.items.setdefault(suffix, [])
+
+        def on(sample: zenoh.Sample) -> None:
+            try:
+                msg = decode(kind, sample.payload.to_bytes())
+            except (msgspec.DecodeError, msgspec.ValidationError):
+                return
+            with self.lock:
+                bucket.append((time.time(), msg))
+
+        return session.declare_subscriber(keys.key(robot, suffix), on)
+
+    def since(self, suffix: str, t: float) -> list[tuple[float, Any]]:
+        with self.lock:
+            return [(ta, m) for ta, m in self.items[suffix] if ta >= t]
+
+    def wait(self, suffix: str, pred: Any, after: float, timeout: float, what: str) -> tuple[float, Any]:
+        end = time.time() + timeout
+        while time.time() < end:
+            for ta, m in self.since(suffix, after):
+                if pred(m):
+                    return ta, m
+            time.sleep(0.01)
+        raise AssertionError(f"timed out waiting for {what}")
+
+
+def test_bridge_limits_times_out_watches_the_controller_and_reports_health(
+    zenoh_router: str, zenoh_client: zenoh.Session, emulator: Emulator, tmp_path: Path
+) -> None:
+    tap = Tap(zenoh_client)
+    bridge = spawn(["motor_bridge", "--robot", ROBOT, "--connect", zenoh_router, "--port", str(emulator.link)],
+                   tmp_path / "bridge.log")  # fmt: skip
+    token = zenoh_client.liveliness().declare_token(keys.alive_key(ROBOT, "controller"))
+    pub = zenoh_client.declare_publisher(keys.key(ROBOT, "wheels/cmd"))
+
+    def send(right: float, left: float, reason: str = "track") -> float:
+        pub.put(encode(WheelCommand(stamp=time.time(), right=right, left=left, reason=reason)))
+        return time.time()
+
+    try:
+        t0 = time.time()
+        tap.wait("bridge/health", lambda h: h.state == "connected", t0, 20, "bridge connected")
+        # limits: 50 rad/s becomes the 10 rad/s limit
+        for _ in range(15):
+            last = send(50.0, -2.0)
+            time.sleep(0.02)
+        _, ws = tap.wait("wheels/state", lambda s: s.setpoint_right == 10.0, t0, 3, "clamped set-point")
+        assert ws.setpoint_left == -2.0 and ws.command_source == "command" and ws.voltage_right > 0
+        # commands stop: zero after the 0.3 s timeout (the MCU's 250 ms watchdog stays fed by zeros)
+        ta, _ = tap.wait("wheels/state", lambda s: s.setpoint_right == 0.0 and s.command_source == "timeout",
+                         last, 3, "timeout zeros")  # fmt: skip
+        print(f"command timeout: zeros {ta - last:.3f} s after the last command")
+        assert 0.25 < ta - last < 0.3 + 0.3, f"zeroed {ta - last:.3f} s after the last command"
+        # the controller's liveliness goes: zeros at once
+        for _ in range(10):
+            send(2.0, 2.0)
+            time.sleep(0.02)
+        tap.wait("wheels/state", lambda s: s.setpoint_right == 2.0, last, 3, "commands again")
+        send(2.0, 2.0)
+        token.undeclare()
+        gone = time.time()
+        ta, _ = tap.wait("wheels/state", lambda s: s.setpoint_right == 0.0, gone, 3, "zeros on liveliness loss")
+        assert ta - gone < 0.25, f"zeroed {ta - gone:.3f} s after the controller disappeared"
+        _, h = tap.wait("bridge/health", lambda h: h.rtt_ms > 0, t0, 3, "a round trip")
+        assert h.protocol_version == p.VERSION and h.firmware == "wmr-emu" and h.crc_errors == 0
+        assert h.rtt_ms < 100 and h.frames_rx > 50 and h.reconnects == 0
+        time.sleep(1.0)
+        rate = len(tap.since("wheels/state", time.time() - 1.0)) / 1.0
+        assert 70 < rate < 130, f"wheels/state at {rate:.0f} Hz"
+    finally:
+        stop(bridge)
+    assert bridge.returncode == 0
+
+
+# --- the whole hardware path: controller -> bridge -> pty -> emulated MCU -> simulated motors --
+
+
+def e_norm(st: ControllerStatus) -> float:
+    return math.hypot(st.e1, st.e2)
+
+
+def test_full_serial_path_tracks_estops_and_survives_an_unplug(
+    zenoh_router: str, zenoh_client: zenoh.Session, tmp_path: Path
+) -> None:
+    link = tmp_path / "mcu-pty"
+    common = ["--robot", ROBOT, "--connect", zenoh_router]
+    procs = [
+        spawn(["simulator", *common, "--serial", "--pty-link", str(link), "--disturbance", "realistic"],
+              tmp_path / "simulator.log"),
+        spawn(["motor_bridge", *common, "--port", str(link)], tmp_path / "bridge.log"),
+        spawn(["controller", *common, "--state-file", str(tmp_path / "ctl.json")], tmp_path / "controller.log"),
+    ]  # fmt: skip
+    tap = Tap(zenoh_client)
+    ask = lambda suffix, req, timeout=5.0: query_sync(zenoh_client, keys.key(ROBOT, suffix), req, timeout=timeout)  # noqa: E731
+    try:
+        t0 = time.time()
+        tap.wait("bridge/health", lambda h: h.state == "connected", t0, 30, "bridge connected")
+        tap.wait("controller/status", lambda s: True, t0, 30, "controller up")
+        reply = ask("controller/start", StartRequest(trajectory="circle"))
+        assert reply.ok, reply.error
+        started = time.time()
+        tap.wait("controller/status", lambda s: s.state == "running" and e_norm(s) < 0.005, started + 3.0, 15,
+                 "converged through the serial path")  # fmt: skip
+        states = tap.since("wheels/state", started + 1.0)
+        assert states and all(s.command_source in ("command", "watchdog") for _, s in states[-50:])
+
+        # e-stop from zenoh reaches the wheels within one command period (20 ms at 50 Hz)
+        asked = time.time()
+        assert ask("controller/estop", Empty()).ok
+        _, cmd = tap.wait("wheels/cmd", lambda c: c.reason == "estop", asked, 3, "estop command")
+        _, ws = tap.wait("wheels/state", lambda s: s.command_source == "estop", asked, 3, "estop at the wheels")
+        assert ws.voltage_right == 0.0 and ws.voltage_left == 0.0
+        latency = ws.stamp - cmd.stamp
+        print(f"e-stop: command -> wheels {1000 * latency:.1f} ms, query -> wheels {1000 * (ws.stamp - asked):.1f} ms")
+        assert latency < 0.020, f"e-stop reached the wheels {1000 * latency:.1f} ms after the command"
+        assert ask("controller/clear", Empty()).ok
+        assert ask("controller/start", StartRequest(trajectory="circle")).ok
+        restarted = time.time()
+        tap.wait("controller/status", lambda s: s.state == "running" and e_norm(s) < 0.005, restarted + 3.0, 15,
+                 "converged again after the e-stop")  # fmt: skip
+
+        # unplug for 1 s mid-run: the bridge reconnects within 1 s of the replug, tracking resumes
+        reply = ask("sim/unplug", UnplugSerial(seconds=1.0), timeout=10.0)
+        assert reply.ok, reply.error
+        replugged = float(reply.detail["replugged_at"])
+        _, h = tap.wait("bridge/health", lambda h: h.state == "connected" and h.reconnects >= 1, replugged - 0.5, 5,
+                        "reconnected")  # fmt: skip
+        print(f"unplug 1 s: reconnected {h.stamp - replugged:.3f} s after the replug")
+        assert h.stamp - replugged < 1.0, f"reconnected {h.stamp - replugged:.2f} s after the replug"
+        assert any(m.state != "connected" for _, m in tap.since("bridge/health", replugged - 1.0))
+        tap.wait("wheels/state", lambda s: s.command_source == "command", replugged, 3, "wheel states again")
+        tap.wait("controller/status", lambda s: s.state == "running" and e_norm(s) < 0.005, replugged + 1.0, 20,
+                 "tracking resumed")  # fmt: skip
+    finally:
+        for proc in reversed(procs):
+            stop(proc)
+    assert not link.exists()
