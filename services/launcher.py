@@ -27,11 +27,12 @@ from services.runtime import DEFAULT_ROUTER, ZenohSettings, zenoh_config
 from wmr import keys
 from wmr.errors import ConfigError
 
-#: The simulated stack, in start order (vision joins it in a later change). With both the
+#: The simulated stack, in start order. Poses take the camera path: the simulator publishes no
+#: poses of its own, camera-sim renders frames from sim/truth and vision tracks them. With both the
 #: simulator and motor_bridge in it, wheel commands take the hardware path: controller ->
 #: motor_bridge -> serial (a pty) -> the simulator's emulated microcontroller -> motors. Without
 #: motor_bridge (``--services simulator,controller``) the simulator takes wheels/cmd directly.
-SIM_STACK: tuple[str, ...] = ("simulator", "motor_bridge", "controller")
+SIM_STACK: tuple[str, ...] = ("simulator", "camera-sim", "vision", "motor_bridge", "controller")
 #: What `wmr up` starts by default: the stack and the web dashboard.
 DEFAULT_SERVICES: tuple[str, ...] = (*SIM_STACK, "dashboard")
 DASHBOARD_URL = "http://127.0.0.1:8080"
@@ -55,7 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="wmr up",
         description="Start a zenoh router and the simulated stack (simulator with an emulated wheel MCU on a pty, "
-        "motor_bridge, controller) and the dashboard; Ctrl-C stops all. --services simulator,controller skips the serial path.",
+        "camera-sim, vision, motor_bridge, controller) and the dashboard; Ctrl-C stops all. "
+        "--services simulator,controller: direct path, the simulator's own poses.",
     )
     p.add_argument("--robot", default=os.environ.get("WMR_ROBOT", "sim"), help="robot name (default sim)")
     p.add_argument(
@@ -102,6 +104,10 @@ class Supervisor:
                 argv += ["--serial", "--pty-link", str(self.pty_link)]
             elif name == "motor_bridge":
                 argv += ["--port", str(self.pty_link)]
+            if name == "simulator" and "vision" in names:
+                argv += ["--pose-hz", "0"]  # poses come from camera-sim's frames through vision
+            elif name == "vision":
+                argv += ["--source", f"zenoh:{keys.PREFIX}/{self.robot}/camera/frame"]
             if args.config_dir and (Path(args.config_dir) / f"{name}.toml").exists():
                 argv += ["--config", str(Path(args.config_dir) / f"{name}.toml")]
             self.children[name] = Child(name, argv, log_dir / f"{name}.log")

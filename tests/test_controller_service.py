@@ -57,6 +57,8 @@ from wmr.messages import (
 from wmr.trajectories import make_trajectory
 
 ROBOT = "t1"
+# Timing-sensitive and process-heavy: run on the same xdist worker as the other such tests.
+pytestmark = pytest.mark.xdist_group("processes")
 R, B = 0.06, 0.155
 POSE_HZ = 30.0
 WHEEL_TAU = 0.02  #: s, first-order lag of the wheels behind the command

@@ -35,6 +35,8 @@ from wmr.messages import (
 )
 
 ROBOT = "mb"
+# Timing-sensitive and process-heavy: run on the same xdist worker as the other such tests.
+pytestmark = pytest.mark.xdist_group("processes")
 PY = sys.executable
 
 

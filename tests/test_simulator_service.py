@@ -149,7 +149,7 @@ def test_config_layers_file_then_env_then_flags() -> None:
 @pytest.mark.parametrize(
     ("file", "env", "needle"),
     [
-        ({"pose_hz": 0}, {}, "pose_hz"),
+        ({"pose_hz": -1}, {}, "pose_hz"),
         ({"pose_hz": "fast"}, {}, "pose_hz"),
         ({"cmd_timeout_s": -1}, {}, "cmd_timeout_s"),
         ({"pose_noise_m": float("nan")}, {}, "pose_noise_m"),
@@ -171,7 +171,7 @@ def test_config_errors_name_the_field(file: dict[str, Any], env: dict[str, str],
 
 def test_main_reports_config_errors_in_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["--pose-hz", "-3"]) == 2
-    assert capsys.readouterr().err.strip() == "wmr simulator: error: pose_hz must be positive, got -3.0"
+    assert capsys.readouterr().err.strip() == "wmr simulator: error: pose_hz must be zero or positive, got -3.0"
     cfg_file = tmp_path / "sim.toml"
     cfg_file.write_text('disturbance = "nope"\n')
     assert main(["--config", str(cfg_file)]) == 2

@@ -209,7 +209,8 @@ def test_wmr_up_starts_supervises_and_stops(tmp_path: Path) -> None:
         session = zenoh.open(zenoh_config(ZenohSettings(connect=(endpoint,))))
         wait_until(lambda: alive(session, "simulator") and alive(session, "controller"), 30, "stack alive")
         ok = subprocess.run(
-            [sys.executable, "-m", "wmr", "status", "--robot", ROBOT, "--connect", endpoint],
+            [sys.executable, "-m", "wmr", "status", "--robot", ROBOT, "--connect", endpoint,
+             "--expect", "simulator,motor_bridge,controller"],
             capture_output=True, text=True, timeout=30,
         )  # fmt: skip
         assert ok.returncode == 0, ok.stdout + ok.stderr

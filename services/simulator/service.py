@@ -77,6 +77,7 @@ from wmr.params import InnerLoopParams, MotorParams, Payload, PlantParams, Robot
 from wmr.types import Pose as PlantPose
 
 log = logging.getLogger("wmr.simulator")
+NEVER = sys.maxsize  #: a physics step that never comes (e.g. no own poses with pose_hz = 0)
 
 TICK_S = 0.002  #: how often the loop wakes up, s
 MAX_LAG_S = 0.5  #: further behind the wall clock than this, skip ahead instead of catching up
@@ -114,9 +115,9 @@ class SimulatorConfig:
     inner_loop: InnerLoopParams = field(default_factory=InnerLoopParams)
 
     def __post_init__(self) -> None:
-        for name in ("physics_hz", "pose_hz", "state_hz", "cmd_timeout_s"):
+        for name in ("physics_hz", "state_hz", "cmd_timeout_s"):
             require_positive(name, getattr(self, name))
-        for name in ("pose_noise_m", "pose_noise_rad", "pose_latency_s", "load_kg"):
+        for name in ("pose_hz", "pose_noise_m", "pose_noise_rad", "pose_latency_s", "load_kg"):
             require_non_negative(name, getattr(self, name))
         for name in ("x0", "y0", "theta0"):
             require_finite(name, getattr(self, name))
@@ -154,7 +155,7 @@ class SimulatorConfig:
 #: Scalar fields: (type, flag, help). Each also reads the env variable WMR_SIM_<FIELD>.
 SCALARS: dict[str, tuple[type, str, str]] = {
     "physics_hz": (float, "--physics-hz", "plant integration rate, Hz"),
-    "pose_hz": (float, "--pose-hz", "camera (pose) rate, Hz"),
+    "pose_hz": (float, "--pose-hz", "camera (pose) rate, Hz; 0: publish no poses (camera-sim + vision do)"),
     "pose_noise_m": (float, "--pose-noise-m", "std of the camera's position noise, m"),
     "pose_noise_rad": (float, "--pose-noise-rad", "std of the camera's heading noise, rad"),
     "pose_latency_s": (float, "--pose-latency", "camera capture-to-publication delay, s"),
@@ -485,6 +486,8 @@ class Simulator:
         self.origin = time.monotonic()  #: monotonic time of physics step 0
         self.pose_k = self.state_k = 0
         self.next_pose_step = self.next_state_step = 0
+        if self.cfg.pose_hz == 0:  # poses come from the camera and the vision service instead
+            self.next_pose_step = NEVER
         self._refill_grid(0)
         self._update_payload()
 
