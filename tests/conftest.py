@@ -123,3 +123,36 @@ def zenoh_client(zenoh_router: str) -> Any:
         yield session
     finally:
         session.close()
+
+
+# --- service processes ----------------------------------------------------------------------
+
+
+def stop_process(p: subprocess.Popen[bytes]) -> None:
+    """SIGTERM, then SIGKILL after 5 s; waits for the process either way."""
+    if p.poll() is None:
+        p.terminate()
+        try:
+            p.wait(5)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def service_alive(session: Any, robot: str, service: str) -> bool:
+    """Whether ``service``'s liveliness token for ``robot`` is on the network now."""
+    from wmr import keys
+
+    return any(r.ok is not None for r in session.liveliness().get(keys.alive_key(robot, service), timeout=0.5))
+
+
+def wait_until(cond: Callable[[], Any], timeout: float, what: str) -> None:
+    """Poll ``cond`` every 50 ms; AssertionError naming ``what`` after ``timeout`` s."""
+    import time
+
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")

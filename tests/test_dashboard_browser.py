@@ -25,7 +25,7 @@ from typing import Any
 import msgspec
 import pytest
 import zenoh
-from conftest import free_port
+from conftest import free_port, service_alive, stop_process, wait_until
 
 from wmr import keys
 from wmr.messages import WheelCommand, decode
@@ -56,29 +56,6 @@ def spawn(args: list[str], log: Path, env: dict[str, str]) -> subprocess.Popen[b
         return subprocess.Popen(
             [sys.executable, "-m", *args], stdout=out, stderr=out, stdin=subprocess.DEVNULL, env=env, cwd=REPO
         )
-
-
-def stop(p: subprocess.Popen[bytes]) -> None:
-    if p.poll() is None:
-        p.terminate()
-        try:
-            p.wait(5)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
-
-
-def alive(session: zenoh.Session, service: str) -> bool:
-    return any(r.ok is not None for r in session.liveliness().get(keys.alive_key(ROBOT, service), timeout=0.5))
-
-
-def wait_until(cond: Any, timeout: float, what: str) -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 class CmdTap:
@@ -123,11 +100,11 @@ def dashboard_stack(zenoh_router: str, zenoh_client: zenoh.Session, tmp_path: Pa
     }
     try:
         for name in procs:
-            wait_until(lambda n=name: alive(zenoh_client, n), 30, f"{name} alive")
+            wait_until(lambda n=name: service_alive(zenoh_client, ROBOT, n), 30, f"{name} alive")
         yield {"url": f"http://127.0.0.1:{port}/", "session": zenoh_client, "dir": tmp_path, "procs": procs}
     finally:
         for p in procs.values():
-            stop(p)
+            stop_process(p)
 
 
 def pick(page: Any, option: str) -> None:

@@ -17,7 +17,7 @@ from typing import Any
 import msgspec
 import pytest
 import zenoh
-from conftest import free_port
+from conftest import free_port, service_alive, stop_process, wait_until
 
 from services.runtime import ZenohSettings, query_sync, zenoh_config
 from wmr import keys
@@ -37,29 +37,6 @@ def spawn(*args: str, log: Path) -> subprocess.Popen[bytes]:
             stdin=subprocess.DEVNULL,
             env={**os.environ, "PYTHONUNBUFFERED": "1"},
         )
-
-
-def stop(p: subprocess.Popen[bytes]) -> None:
-    if p.poll() is None:
-        p.terminate()
-        try:
-            p.wait(5)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
-
-
-def alive(session: zenoh.Session, service: str) -> bool:
-    return any(r.ok is not None for r in session.liveliness().get(keys.alive_key(ROBOT, service), timeout=0.5))
-
-
-def wait_until(cond: Any, timeout: float, what: str) -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 class Tap:
@@ -100,7 +77,7 @@ def stack(zenoh_router: str, zenoh_client: zenoh.Session, tmp_path: Path) -> Ite
     def start(name: str) -> subprocess.Popen[bytes]:
         extra = ["--state-file", str(state_file)] if name == "controller" else ["--disturbance", "realistic"]
         procs[name] = spawn(name, "--robot", ROBOT, "--connect", zenoh_router, *extra, log=tmp_path / f"{name}.log")
-        wait_until(lambda: alive(zenoh_client, name), 20, f"{name} alive")
+        wait_until(lambda: service_alive(zenoh_client, ROBOT, name), 20, f"{name} alive")
         return procs[name]
 
     start("simulator")
@@ -109,7 +86,7 @@ def stack(zenoh_router: str, zenoh_client: zenoh.Session, tmp_path: Path) -> Ite
         yield {"start": start, "procs": procs, "endpoint": zenoh_router, "session": zenoh_client, "dir": tmp_path}
     finally:
         for p in procs.values():
-            stop(p)
+            stop_process(p)
 
 
 def start_run(session: zenoh.Session) -> float:
@@ -207,7 +184,11 @@ def test_wmr_up_starts_supervises_and_stops(tmp_path: Path) -> None:
     try:
         time.sleep(1.0)
         session = zenoh.open(zenoh_config(ZenohSettings(connect=(endpoint,))))
-        wait_until(lambda: alive(session, "simulator") and alive(session, "controller"), 30, "stack alive")
+        wait_until(
+            lambda: service_alive(session, ROBOT, "simulator") and service_alive(session, ROBOT, "controller"),
+            30,
+            "stack alive",
+        )
         ok = subprocess.run(
             [sys.executable, "-m", "wmr", "status", "--robot", ROBOT, "--connect", endpoint,
              "--expect", "simulator,motor_bridge,controller"],
@@ -220,8 +201,8 @@ def test_wmr_up_starts_supervises_and_stops(tmp_path: Path) -> None:
         victims = subprocess.run(["pgrep", "-f", f"wmr controller --robot {ROBOT}"], capture_output=True, text=True)
         for p in victims.stdout.split():
             os.kill(int(p), signal.SIGKILL)
-        wait_until(lambda: not alive(session, "controller"), 5, "controller gone")
-        wait_until(lambda: alive(session, "controller"), 15, "controller restarted")
+        wait_until(lambda: not service_alive(session, ROBOT, "controller"), 5, "controller gone")
+        wait_until(lambda: service_alive(session, ROBOT, "controller"), 15, "controller restarted")
         assert (tmp_path / "logs" / "controller.log").read_text().count("starting: ") == 2
     finally:
         if session is not None:
