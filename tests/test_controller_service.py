@@ -436,7 +436,7 @@ async def test_restart_resumes_the_same_run_without_a_jump(
     assert saved["controller"]["name"] == "dob"
     t_restart = time.time()
     async with service(zenoh_router, zenoh_client, cfg):
-        await asyncio.sleep(1.5)
+        await asyncio.sleep(2.5)  # start-up, the wait for a wheel state and the 0.5 s ramp, with margin
         await bot.stop()
         assert (await ask(zenoh_client, "controller/stop", Empty())).ok
     assert json.loads(cfg.state_file.read_text())["state"] == "idle"  # type: ignore[union-attr]
