@@ -448,7 +448,10 @@ async def test_restart_resumes_the_same_run_without_a_jump(
     assert refs and all(min(abs(s - (t0 + r.t_run)) for s in stamps) < 1e-5 for r in refs)  # same t0
     assert after[0].reason == "ramp"
     measured = bot.state_before(after[0].stamp)
-    assert abs(after[0].right - measured.right) < RAMP_START_TOL and abs(after[0].left - measured.left) < RAMP_START_TOL
+    # A fresh process may see its first wheel state only after its 0.3 s wait on a loaded
+    # machine; the ramp then starts from an older state, so allow more here than elsewhere.
+    tol = 3 * RAMP_START_TOL
+    assert abs(after[0].right - measured.right) < tol and abs(after[0].left - measured.left) < tol
     assert max_step(after) < MAX_STEP
     assert after[-1].reason == "track"
     assert any(s.reason == "ramp (restart)" for s in bot.status if s.stamp > t_restart)

@@ -68,7 +68,7 @@ ENV_PREFIX = "WMR_CONTROLLER_"
 DEADMAN_CHECK_HZ = 50.0  #: how often the deadman looks at the newest pose's age
 MAX_POSE_AHEAD_S = 1.0  #: a pose stamped further in the future than this is rejected (clock skew)
 WHEEL_STATE_MAX_AGE_S = 0.5  #: older wheel states count as "no measurement" (ramp from 0)
-WHEEL_STATE_WAIT_S = 1.0  #: after a (re)start, how long to wait for a first wheel state
+WHEEL_STATE_WAIT_S = 0.3  #: after a (re)start, how long to wait for a first wheel state
 STATE_VERSION = 1
 
 IDLE, RUNNING, DEADMAN, ESTOP = "idle", "running", "deadman", "estop"
