@@ -169,6 +169,16 @@ class Bot:
     def state_before(self, t: float) -> WheelState:
         return [s for s in self.states if s.stamp <= t][-1]
 
+    def ramp_starts_from_a_measurement(self, cmd: WheelCommand) -> bool:
+        """Whether ``cmd`` (a ramp's first command) starts at one of the last wheel states sent.
+
+        The controller uses the newest state it has received; the one sent just before the
+        command may still be on the wire, and while the wheels accelerate (20 ms lag) two
+        consecutive 30 Hz states differ by more than the tolerance, so the last three count.
+        """
+        recent = [s for s in self.states if s.stamp <= cmd.stamp][-3:]
+        return any(abs(cmd.right - s.right) < RAMP_START_TOL and abs(cmd.left - s.left) < RAMP_START_TOL for s in recent)
+
 
 def at_circle_start() -> tuple[float, float, float]:
     ref = make_trajectory("circle", **CIRCLE).sample(0.0)
@@ -313,8 +323,7 @@ async def test_deadman_then_resume_ramps_from_measured_wheels(
 
     after = tracking(bot.cmds_after(t_resume))
     assert after[0].reason == "ramp"
-    measured = bot.state_before(after[0].stamp)
-    assert abs(after[0].right - measured.right) < RAMP_START_TOL and abs(after[0].left - measured.left) < RAMP_START_TOL
+    assert bot.ramp_starts_from_a_measurement(after[0]), (after[0], bot.state_before(after[0].stamp))
     assert max_step(after) < MAX_STEP
     assert after[-1].reason == "track"
     assert bot.status[-1].state == "running"
@@ -412,10 +421,7 @@ async def test_bad_start_and_gains_changes(
     assert all(c.reason == "track" for c in around[:first])
     measured = bot.state_before(around[first].stamp)
     assert abs(measured.right) > 3.0  # the wheels were turning: the ramp starts from there
-    assert (
-        abs(around[first].right - measured.right) < RAMP_START_TOL
-        and abs(around[first].left - measured.left) < RAMP_START_TOL
-    )
+    assert bot.ramp_starts_from_a_measurement(around[first]), (around[first], measured)
     assert max_step(around) < MAX_STEP
     assert around[-1].reason == "track"
 
@@ -447,11 +453,7 @@ async def test_restart_resumes_the_same_run_without_a_jump(
     refs = [r for r in bot.refs if r.stamp > t_restart]
     assert refs and all(min(abs(s - (t0 + r.t_run)) for s in stamps) < 1e-5 for r in refs)  # same t0
     assert after[0].reason == "ramp"
-    measured = bot.state_before(after[0].stamp)
-    # A fresh process may see its first wheel state only after its 0.3 s wait on a loaded
-    # machine; the ramp then starts from an older state, so allow more here than elsewhere.
-    tol = 3 * RAMP_START_TOL
-    assert abs(after[0].right - measured.right) < tol and abs(after[0].left - measured.left) < tol
+    assert bot.ramp_starts_from_a_measurement(after[0]), (after[0], bot.state_before(after[0].stamp))
     assert max_step(after) < MAX_STEP
     assert after[-1].reason == "track"
     assert any(s.reason == "ramp (restart)" for s in bot.status if s.stamp > t_restart)
