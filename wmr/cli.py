@@ -191,6 +191,8 @@ DELEGATED: dict[str, tuple[str, str]] = {
     "status": ("services.status", "show which services are alive and what the robot is doing"),
     "record": ("services.recorder", "record every key of a robot to an MCAP file"),
     "replay": ("services.replay", "republish an MCAP recording"),
+    "router": ("services.router", "run a zenoh router (loopback by default; a config file for multi-host)"),
+    "health": ("services.health", "exit 0 if the named services of a robot are alive (container health checks)"),
 }
 
 
