@@ -17,7 +17,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import msgspec
 import numpy as np
@@ -46,6 +46,9 @@ from wmr.metrics import compute_metrics
 from wmr.model import slip_disturbance, tracking_error
 from wmr.sim import COLUMNS, ExperimentConfig, Resolved, RunResult, initial_pose, resolve
 from wmr.types import Pose as CorePose
+
+if TYPE_CHECKING:
+    from wmr.campaign import PlannedRun
 
 WATCHED: dict[str, type[Message]] = {
     "pose": Pose,
@@ -158,92 +161,180 @@ def _at(items: list[Any], stamps: list[float], t: float) -> Any:
     return items[max(i, 0)]
 
 
-def run_live(a: argparse.Namespace, cfg: ExperimentConfig) -> int:
+def open_session(connect: str) -> zenoh.Session:
+    try:
+        return zenoh.open(zenoh_config(ZenohSettings(connect=(connect,))))
+    except Exception as exc:
+        raise ConfigError(f"cannot reach zenoh at {connect}: {exc}") from None
+
+
+def check_stack(session: zenoh.Session, robot: str, connect: str) -> bool:
+    """Raise ConfigError unless a controller is alive; True when a simulator is too."""
+    alive = alive_services(session, robot)
+    if "controller" not in alive:
+        raise ConfigError(
+            f"no controller alive for robot {robot!r} at {connect} (alive: {sorted(alive) or 'none'}); "
+            "start the stack with `wmr up`"
+        )
+    return "simulator" in alive
+
+
+def live_run(
+    session: zenoh.Session,
+    robot: str,
+    connect: str,
+    rs: Resolved,
+    out: Path,
+    *,
+    simulated: bool,
+    force: bool = False,
+    quiet: bool = False,
+    report: bool = True,
+) -> dict[str, Any]:
+    """One run through the stack into ``out`` (run.mcap and the offline files); its metrics.
+
+    Ctrl-C during the run stops it and keeps what was recorded: the metrics then say
+    ``"interrupted": True``. Raises ConfigError if the stack refuses a request.
+    """
     from tqdm import tqdm
 
     from services.recorder import Recorder
 
+    cfg = rs.cfg
+    pose0 = initial_pose(rs.trajectory, cfg.initial_offset)
+    if simulated:
+        ask(session, robot, "sim/disturbance", SetDisturbance(profile=rs.profile.to_dict()))
+        ask(session, robot, "sim/payload", SetPayload(mass_kg=cfg.load_kg))
+        ask(session, robot, "sim/reset", ResetPose(x=pose0.x, y=pose0.y, theta=pose0.theta))
+    if cfg.pose_noise_m or cfg.pose_noise_rad or cfg.pose_latency_s:
+        print("note: pose noise and latency are the simulator's settings in a live run", file=sys.stderr)
+    interrupted = False
+    with staged_dir(out, force) as tmp:
+        recorder = Recorder(tmp / "run.mcap", robot)
+        recorder.attach(session)
+        collector = Collector(session, robot)
+        time.sleep(0.2)  # let the subscriptions reach the router before the run starts
+        detail = ask(
+            session,
+            robot,
+            "controller/start",
+            StartRequest(
+                trajectory=cfg.trajectory,
+                trajectory_params=dict(cfg.trajectory_params),
+                controller=cfg.controller,
+                controller_params=dict(cfg.controller_params),
+            ),
+        )
+        t0 = float(detail.get("t0", time.time()))
+        try:
+            with tqdm(total=round(cfg.duration), unit="s", disable=quiet, file=sys.stderr, leave=False) as bar:
+                while (elapsed := time.time() - t0) < cfg.duration:
+                    bar.n = min(round(elapsed), bar.total)
+                    bar.refresh()
+                    time.sleep(0.2)
+        except KeyboardInterrupt:
+            interrupted = True
+        ask(session, robot, "controller/stop", Empty())
+        time.sleep(0.1)
+        got = collector.close()
+        recorder.close()
+        data = rows_from_wire(rs, got, t0)
+        wall = max(time.time() - t0, 1e-9)
+        poses = len(got["pose"])
+        run = RunResult(data, wall, bool(np.isfinite(data[:, : COLUMNS.index("saturated")]).all()), {})
+        metrics = compute_metrics(run, cfg.settle_s, cfg.robot.wheel_speed_limit)
+        metrics["real_time_factor"] = metrics["sim_time_s"] / wall
+        metrics["interrupted"] = interrupted
+        metrics["pose_rate_hz"] = poses / wall
+        config = {**rs.to_dict(), "live": {"robot": robot, "connect": connect, "simulated": simulated, "t0": t0}}
+        rate = metrics["pose_rate_hz"]
+        if abs(rate - cfg.control_hz) > 0.1 * cfg.control_hz:
+            print(f"note: poses came at {rate:.1f} Hz, not --control-hz {cfg.control_hz:g}", file=sys.stderr)
+        write_run_files(tmp, config, run, metrics, cfg.settle_s, default_title(cfg, live=True) if report else None)
+    return metrics
+
+
+def place_robot(rs: Resolved, wait: bool) -> None:
+    """On hardware: say where the robot goes (and wait for Enter when a person is at the terminal)."""
+    pose0 = initial_pose(rs.trajectory, rs.cfg.initial_offset)
+    print(
+        f"hardware: place the robot at x={pose0.x:.3f} m, y={pose0.y:.3f} m, theta={pose0.theta:.3f} rad",
+        file=sys.stderr,
+    )
+    if wait and sys.stdin.isatty():
+        input("press Enter when it is there (Ctrl-C stops the campaign) ")
+
+
+def run_live(a: argparse.Namespace, cfg: ExperimentConfig) -> int:
     rs = resolve(cfg)
-    robot = a.robot
     out = Path(a.out)
+    session = open_session(a.connect)
     try:
-        session = zenoh.open(zenoh_config(ZenohSettings(connect=(a.connect,))))
-    except Exception as exc:
-        raise ConfigError(f"cannot reach zenoh at {a.connect}: {exc}") from None
-    try:
-        alive = alive_services(session, robot)
-        if "controller" not in alive:
-            raise ConfigError(
-                f"no controller alive for robot {robot!r} at {a.connect} (alive: {sorted(alive) or 'none'}); "
-                "start the stack with `wmr up`"
-            )
-        pose0 = initial_pose(rs.trajectory, cfg.initial_offset)
-        simulated = "simulator" in alive
-        if simulated:
-            ask(session, robot, "sim/disturbance", SetDisturbance(profile=rs.profile.to_dict()))
-            ask(session, robot, "sim/payload", SetPayload(mass_kg=cfg.load_kg))
-            ask(session, robot, "sim/reset", ResetPose(x=pose0.x, y=pose0.y, theta=pose0.theta))
-        else:
-            print(
-                f"hardware: place the robot at x={pose0.x:.3f} m, y={pose0.y:.3f} m, theta={pose0.theta:.3f} rad",
-                file=sys.stderr,
-            )
-        if cfg.pose_noise_m or cfg.pose_noise_rad or cfg.pose_latency_s:
-            print("note: pose noise and latency are the simulator's settings in a live run", file=sys.stderr)
-        interrupted = False
-        with staged_dir(out, a.force) as tmp:
-            recorder = Recorder(tmp / "run.mcap", robot)
-            recorder.attach(session)
-            collector = Collector(session, robot)
-            time.sleep(0.2)  # let the subscriptions reach the router before the run starts
-            detail = ask(
-                session,
-                robot,
-                "controller/start",
-                StartRequest(
-                    trajectory=cfg.trajectory,
-                    trajectory_params=dict(cfg.trajectory_params),
-                    controller=cfg.controller,
-                    controller_params=dict(cfg.controller_params),
-                ),
-            )
-            t0 = float(detail.get("t0", time.time()))
-            try:
-                with tqdm(total=round(cfg.duration), unit="s", disable=a.quiet, file=sys.stderr, leave=False) as bar:
-                    while (elapsed := time.time() - t0) < cfg.duration:
-                        bar.n = min(round(elapsed), bar.total)
-                        bar.refresh()
-                        time.sleep(0.2)
-            except KeyboardInterrupt:
-                interrupted = True
-            ask(session, robot, "controller/stop", Empty())
-            time.sleep(0.1)
-            got = collector.close()
-            recorder.close()
-            data = rows_from_wire(rs, got, t0)
-            wall = max(time.time() - t0, 1e-9)
-            poses = len(got["pose"])
-            run = RunResult(data, wall, bool(np.isfinite(data[:, : COLUMNS.index("saturated")]).all()), {})
-            metrics = compute_metrics(run, cfg.settle_s, cfg.robot.wheel_speed_limit)
-            metrics["real_time_factor"] = metrics["sim_time_s"] / wall
-            metrics["interrupted"] = interrupted
-            metrics["pose_rate_hz"] = poses / wall
-            config = {
-                **rs.to_dict(),
-                "live": {"robot": robot, "connect": a.connect, "simulated": simulated, "t0": t0},
-            }
-            rate = metrics["pose_rate_hz"]
-            if abs(rate - cfg.control_hz) > 0.1 * cfg.control_hz:
-                print(f"note: poses came at {rate:.1f} Hz, not --control-hz {cfg.control_hz:g}", file=sys.stderr)
-            title = None if a.no_report else default_title(cfg, live=True)
-            write_run_files(tmp, config, run, metrics, cfg.settle_s, title)
+        simulated = check_stack(session, a.robot, a.connect)
+        if not simulated:
+            place_robot(rs, wait=False)
+        metrics = live_run(
+            session,
+            a.robot,
+            a.connect,
+            rs,
+            out,
+            simulated=simulated,
+            force=a.force,
+            quiet=a.quiet,
+            report=not a.no_report,
+        )
     finally:
         session.close()
     from wmr.cli import format_metrics
 
     print(format_metrics(metrics))
     print(f"wrote {out}/: config.json metrics.json timeseries.csv run.mcap" + ("" if a.no_report else " report.png"))
-    if interrupted:
+    if metrics["interrupted"]:
         print("wmr: interrupted; the run was stopped and what was recorded is kept", file=sys.stderr)
         return 130
     return 0 if metrics["finite"] else 1
+
+
+class LiveRunner:
+    """``wmr campaign run --live``: each planned run through the running stack, in real time.
+
+    One zenoh session for the whole campaign; the stack is checked before every run (a
+    campaign can outlive a restarted service). On hardware it asks for the robot to be
+    placed before each run.
+    """
+
+    def __init__(self, connect: str, robot: str, *, quiet: bool = False) -> None:
+        self.connect, self.robot, self.quiet = connect, robot, quiet
+        self.session: zenoh.Session | None = None
+
+    def __enter__(self) -> LiveRunner:
+        self.session = open_session(self.connect)
+        try:
+            check_stack(self.session, self.robot, self.connect)
+        except BaseException:
+            self.session.close()
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.session is not None:
+            self.session.close()
+
+    def __call__(self, p: PlannedRun, folder: Path, report: bool) -> dict[str, Any]:
+        assert self.session is not None, "use LiveRunner as a context manager"
+        rs = resolve(p.config)
+        simulated = check_stack(self.session, self.robot, self.connect)
+        if not simulated:
+            place_robot(rs, wait=True)
+        return live_run(
+            self.session,
+            self.robot,
+            self.connect,
+            rs,
+            folder,
+            simulated=simulated,
+            force=True,
+            quiet=self.quiet,
+            report=report,
+        )

@@ -3,16 +3,28 @@
 from __future__ import annotations
 
 import itertools
+import math
 import re
+import signal
 import subprocess
 from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import RUN_FILES, WmrRunner, assert_config_error, leftovers, read_json, wmr_command
+from conftest import (
+    RUN_FILES,
+    WmrRunner,
+    assert_config_error,
+    leftovers,
+    popen_wmr,
+    read_json,
+    wait_until,
+    wmr_command,
+)
 
 from wmr.campaign import load_campaign, run_campaign
 from wmr.metrics import SUMMARY_FIELDS
+from wmr.sim import resolve
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -64,7 +76,8 @@ def test_one_complete_folder_per_run(campaign_dir: Path) -> None:
     assert folders == SMALL_NAMES
     for name in SMALL_NAMES:
         assert {p.name for p in (campaign_dir / name).iterdir()} == RUN_FILES, name
-    assert {p.name for p in campaign_dir.iterdir() if p.is_file()} == {"summary.json", "summary.md"}
+    files = {p.name for p in campaign_dir.iterdir() if p.is_file() and not p.name.startswith(".")}
+    assert files == {"campaign.json", "summary.json", "summary.md", "comparison.png"}
     assert leftovers(campaign_dir) == []
 
 
@@ -127,13 +140,23 @@ def test_summary_md_is_a_table_with_the_best_in_bold(campaign_dir: Path) -> None
     assert sum(c[col].startswith("**") for c in body) == 3  # circle, eight, square
 
 
-def test_existing_campaign_folder_is_refused(campaign_dir: Path, wmr: WmrRunner) -> None:
-    before = sorted(p.name for p in campaign_dir.iterdir())
-    summary = (campaign_dir / "summary.json").read_text()
+def test_rerunning_a_finished_campaign_redoes_nothing(campaign_dir: Path, wmr: WmrRunner) -> None:
+    stamps = {p: p.stat().st_mtime_ns for p in campaign_dir.glob("*/*")}
+    rows = read_json(campaign_dir / "summary.json")["runs"]
     proc = wmr("campaign", "run", "small.toml", "--out", "out", "-q", cwd=campaign_dir.parent)
-    assert_config_error(proc, "out", "--force")
-    assert sorted(p.name for p in campaign_dir.iterdir()) == before
-    assert (campaign_dir / "summary.json").read_text() == summary
+    assert proc.returncode == 0, proc.stderr
+    assert "resuming: 5 of 5 runs already finished" in proc.stderr
+    assert {p: p.stat().st_mtime_ns for p in campaign_dir.glob("*/*")} == stamps
+    assert read_json(campaign_dir / "summary.json")["runs"] == rows
+
+
+def test_a_folder_that_is_not_a_campaign_is_refused(tmp_path: Path, wmr: WmrRunner) -> None:
+    (tmp_path / "small.toml").write_text(SMALL)
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "notes.txt").write_text("mine")
+    proc = wmr("campaign", "run", "small.toml", "--out", "out", "-q")
+    assert_config_error(proc, "out", "campaign.json", "--force")
+    assert [p.name for p in (tmp_path / "out").iterdir()] == ["notes.txt"]
 
 
 # --- bad campaign files -------------------------------------------------------------------
@@ -150,6 +173,12 @@ BAD_CAMPAIGNS = [
     ("unsafe-run-name", '[[runs]]\nname = ".."\n', ["c.toml", "runs[0]", "'..'"]),
     ("unknown-default", "[defaults]\nduraton = 4\n[matrix]\ncontroller = ['dob']\n", ["c.toml", "duraton"]),
     ("no-runs", "[defaults]\nduration = 4\n", ["c.toml", "no runs"]),
+    ("bad-repetitions", 'repetitions = 0\n[matrix]\ncontroller = ["dob"]\n', ["c.toml", "repetitions", "0"]),
+    ("seeds-twice", "repetitions = 2\n[matrix]\nseed = [1, 2]\n", ["c.toml", "matrix.seed", "repetitions"]),
+    ("bad-loops", "[[runs]]\nloops = 0\n", ["c.toml", "runs[0]", "loops", "0"]),
+    ("loops-text", '[matrix]\ncontroller = ["dob"]\nsettle_loops = "one"\n', ["c.toml", "settle_loops", "one"]),
+    ("matrix-list-of-numbers", "matrix = [1, 2]\n", ["c.toml", "matrix", "list of tables"]),
+    ("bad-block-name", '[[matrix]]\nname = 3\ncontroller = ["dob"]\n', ["c.toml", "matrix[0].name"]),
 ]
 
 
@@ -171,10 +200,11 @@ def test_bad_campaign_exits_2_and_writes_nothing(
 # --- the paper's campaign -----------------------------------------------------------------
 
 
-def test_paper_campaign_plans_48_runs() -> None:
+def test_paper_campaign_plans_the_simulations_and_the_load_experiments() -> None:
     campaign = load_campaign(str(REPO / "experiments" / "paper.toml"))
-    assert len(campaign.runs) == 48
-    combos = {(r.config.trajectory, r.config.controller, r.config.disturbance, r.config.load_kg) for r in campaign.runs}
+    assert len(campaign.runs) == 48 + 8
+    sims = [r for r in campaign.runs if not r.name.startswith("load_")]
+    combos = {(r.config.trajectory, r.config.controller, r.config.disturbance, r.config.load_kg) for r in sims}
     expected = set(
         itertools.product(
             ("circle", "eight"),
@@ -184,9 +214,19 @@ def test_paper_campaign_plans_48_runs() -> None:
         )
     )
     assert combos == expected
-    assert len({r.name for r in campaign.runs}) == 48
-    assert all(r.config.duration == 120.0 and r.config.settle_s == 60.0 for r in campaign.runs)
+    assert len({r.name for r in campaign.runs}) == 56
+    assert all(r.config.duration == 120.0 and r.config.settle_s == 60.0 for r in sims)
     assert campaign.description.strip()
+    # Section 6: circle and square, four loops, unloaded and 5 kg, DOB against no observer.
+    load = [r for r in campaign.runs if r.name.startswith("load_")]
+    assert {(r.config.trajectory, r.config.load_kg, r.config.controller) for r in load} == set(
+        itertools.product(("circle", "square"), (0.0, 5.0), ("dob", "nodob"))
+    )
+    for r in load:
+        period = resolve(r.config).trajectory.period
+        assert period is not None
+        assert r.config.duration == pytest.approx(4 * period) and r.config.settle_s == pytest.approx(period)
+        assert r.config.disturbance == "realistic"
 
 
 # --- Ctrl-C in the middle of a campaign ---------------------------------------------------
@@ -221,3 +261,199 @@ def test_interrupted_campaign_keeps_finished_runs(tmp_path: Path) -> None:
     md = (out / "summary.md").read_text()
     assert "Interrupted" in md
     assert len([line for line in md.splitlines() if line.startswith("| ")]) == 1 + 2  # header + 2 runs
+
+
+# --- resuming -----------------------------------------------------------------------------
+
+THREE = '[defaults]\nduration = {duration}\nsettle_s = 1.0\n[matrix]\ncontroller = ["dob", "nodob", "kanayama"]\n'
+
+
+def run_files(out: Path) -> dict[Path, bytes]:
+    return {p: p.read_bytes() for p in out.glob("*/*")}
+
+
+def test_resumed_campaign_runs_only_what_did_not_finish(tmp_path: Path) -> None:
+    path = tmp_path / "c.toml"
+    path.write_text(THREE.format(duration=2.0))
+    campaign = load_campaign(path)
+    out = tmp_path / "out"
+    ran: list[str] = []
+
+    def stop_after_two(run: Any, metrics: dict[str, Any]) -> None:
+        ran.append(run.name)
+        if len(ran) == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_campaign(campaign, out, progress=False, on_run=stop_after_two, log=lambda _: None)
+    before = run_files(out)
+    logged: list[str] = []
+    rows = run_campaign(campaign, out, progress=False, on_run=lambda run, m: ran.append(run.name), log=logged.append)
+
+    assert ran == ["dob", "nodob", "kanayama"]  # the first two were not run again
+    assert logged[1:] == [f"resuming: 2 of 3 runs already finished in {out}/ (--force redoes them)"]
+    assert {p: b for p, b in run_files(out).items() if p in before} == before
+    assert [r["name"] for r in rows] == ["dob", "nodob", "kanayama"]
+    summary = read_json(out / "summary.json")
+    assert (summary["interrupted"], summary["finished_runs"], summary["planned_runs"]) == (False, 3, 3)
+    assert "Interrupted" not in (out / "summary.md").read_text()
+
+
+def test_a_run_planned_differently_is_run_again(tmp_path: Path) -> None:
+    path = tmp_path / "c.toml"
+    path.write_text(THREE.format(duration=2.0))
+    out = tmp_path / "out"
+    run_campaign(load_campaign(path), out, progress=False, report=False)
+    path.write_text(THREE.format(duration=2.0).replace('"kanayama"', '"kanayama"]\nload_kg = [5.0'))
+    ran: list[str] = []
+    run_campaign(load_campaign(path), out, progress=False, report=False, on_run=lambda r, m: ran.append(r.name))
+    assert ran == ["dob", "nodob", "kanayama"]  # every run now carries 5 kg: none of the old ones count
+    assert all(read_json(out / n / "config.json")["load_kg"] == 5.0 for n in ran)
+    ran.clear()
+    run_campaign(
+        load_campaign(path), out, progress=False, report=False, force=True, on_run=lambda r, m: ran.append(r.name)
+    )
+    assert ran == ["dob", "nodob", "kanayama"]  # --force redoes finished runs
+
+
+@pytest.mark.parametrize("how", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL], ids=["ctrl-c", "term", "kill-9"])
+def test_interrupted_process_then_rerun_completes_without_repeating_or_corrupting(
+    tmp_path: Path, wmr: WmrRunner, how: signal.Signals
+) -> None:
+    (tmp_path / "c.toml").write_text(THREE.format(duration=150.0))  # about a second of wall time each
+    proc = popen_wmr("campaign", "run", "c.toml", "--out", "out", "--no-report", "-q", cwd=tmp_path)
+    out = tmp_path / "out"
+    try:
+        # Mid-way: the first run is in place and the second one is being written.
+        wait_until(lambda: (out / "dob" / "metrics.json").exists() and bool(leftovers(out)), 60, "second run started")
+        proc.send_signal(how)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == (-signal.SIGKILL if how == signal.SIGKILL else 130), err
+    assert not (out / "kanayama").exists()
+    before = run_files(out)
+    finished = {p.parent.name for p in before}
+    assert "dob" in finished
+    if how != signal.SIGKILL:
+        assert "interrupted" in err and "Traceback" not in err
+        summary = read_json(out / "summary.json")
+        assert summary["interrupted"] is True and summary["finished_runs"] == len(finished)
+        assert leftovers(out) == []
+
+    again = wmr("campaign", "run", "c.toml", "--out", "out", "--no-report", "-q", timeout=120)
+    assert again.returncode == 0, again.stderr
+    assert f"resuming: {len(finished)} of 3 runs" in again.stderr
+    assert {p: b for p, b in run_files(out).items() if p.parent.name in finished} == before  # not run again
+    assert leftovers(out) == []  # a killed run's half-written folder is cleared
+    summary = read_json(out / "summary.json")
+    assert (summary["interrupted"], summary["finished_runs"]) == (False, 3)
+    for row in summary["runs"]:
+        assert row == {
+            **row,
+            **{k: v for k, v in read_json(out / row["name"] / "metrics.json").items() if k != "per_loop"},
+        }
+
+
+def test_two_processes_never_write_one_campaign_folder(tmp_path: Path, wmr: WmrRunner) -> None:
+    (tmp_path / "c.toml").write_text(THREE.format(duration=150.0))
+    proc = popen_wmr("campaign", "run", "c.toml", "--out", "out", "--no-report", "-q", cwd=tmp_path)
+    try:
+        wait_until(lambda: bool(leftovers(tmp_path / "out")), 60, "first run started")
+        second = wmr("campaign", "run", "c.toml", "--out", "out", "-q")
+        assert_config_error(second, "out", "another")
+    finally:
+        proc.kill()
+        proc.communicate()
+
+
+# --- repetitions and cells ----------------------------------------------------------------
+
+NOISY = """\
+repetitions = 3
+[defaults]
+duration = 6.0
+settle_s = 3.0
+disturbance = "realistic"
+pose_noise_m = 0.003
+seed = 10
+[matrix]
+controller = ["dob", "nodob"]
+load_kg = [0.0, 5.0]
+"""
+
+
+@pytest.fixture(scope="module")
+def noisy(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    base = tmp_path_factory.mktemp("noisy")
+    (base / "n.toml").write_text(NOISY)
+    run_campaign(load_campaign(base / "n.toml"), base / "out", progress=False, log=lambda _: None)
+    return base / "out"
+
+
+def test_repetitions_run_every_cell_with_consecutive_seeds(noisy: Path) -> None:
+    summary = read_json(noisy / "summary.json")
+    rows = summary["runs"]
+    assert len(rows) == 12 and summary["repetitions"] == 3
+    assert [r["name"] for r in rows[:3]] == ["dob_0kg_seed10", "dob_0kg_seed11", "dob_0kg_seed12"]
+    assert {r["cell"] for r in rows} == {"dob_0kg", "dob_5kg", "nodob_0kg", "nodob_5kg"}
+    for r in rows:
+        assert read_json(noisy / r["name"] / "config.json")["seed"] == r["seed"]
+    same_cell = [r["steady_rms_error_m"] for r in rows if r["cell"] == "dob_0kg"]
+    assert len(set(same_cell)) == 3  # the seeds give different noise, so different figures
+
+
+def test_cells_give_mean_and_spread_of_their_runs(noisy: Path) -> None:
+    summary = read_json(noisy / "summary.json")
+    cells = {c["cell"]: c for c in summary["cells"]}
+    assert list(cells) == ["dob_0kg", "dob_5kg", "nodob_0kg", "nodob_5kg"]
+    for name, cell in cells.items():
+        members = [r for r in summary["runs"] if r["cell"] == name]
+        assert cell["n"] == cell["n_finite"] == 3 and cell["seeds"] == [10, 11, 12]
+        assert (cell["controller"], cell["load_kg"]) == (members[0]["controller"], members[0]["load_kg"])
+        for key in ("steady_rms_error_m", "steady_max_error_m", "max_cmd_step_rad_s"):
+            vals = [r[key] for r in members]
+            mean = sum(vals) / 3
+            std = math.sqrt(sum((v - mean) ** 2 for v in vals) / 2)
+            assert cell[key]["mean"] == pytest.approx(mean) and cell[key]["std"] == pytest.approx(std)
+            assert (cell[key]["min"], cell[key]["max"]) == (min(vals), max(vals))
+    text = (noisy / "summary.md").read_text()
+    table = [
+        md_cells(line) for line in text.split("## Cells")[1].split("## Runs")[0].splitlines() if line.startswith("|")
+    ]
+    assert table[0][:4] == ["cell", "controller", "load (kg)", "n"]
+    body = {row[0]: row for row in table[2:]}
+    rms = cells["dob_5kg"]["steady_rms_error_m"]
+    mean, spread = body["dob_5kg"][4].split(" [")[0].split(" ± ")
+    assert float(mean) == pytest.approx(1e3 * rms["mean"], rel=0.01)
+    assert float(spread) == pytest.approx(1e3 * rms["std"], rel=0.01)
+    assert body["dob_5kg"][3] == "3/3"
+
+
+def test_comparison_plot_has_a_panel_per_trajectory_and_the_payload_on_x(noisy: Path) -> None:
+    from matplotlib import image
+
+    from wmr.report import comparison_axis
+
+    png = image.imread(noisy / "comparison.png")
+    assert png.shape[0] > 300 and png.shape[1] > 300
+    assert png[..., :3].std() > 0.05  # something is drawn, not a blank canvas
+    cells = read_json(noisy / "summary.json")["cells"]
+    assert comparison_axis(cells) == "load_kg"
+    assert comparison_axis([{**c, "load_kg": 5.0} for c in cells]) is None
+    assert "comparison.png" in (noisy / "summary.md").read_text()
+
+
+def test_multi_loop_runs_report_every_loop(tmp_path: Path) -> None:
+    (tmp_path / "l.toml").write_text(
+        '[[matrix]]\nname = "load"\ntrajectory = ["square"]\ncontroller = ["dob"]\nloops = 3\nsettle_loops = 1\n'
+        "trajectory_params = { side = 0.4, speed = 0.2 }\n"
+    )
+    rows = run_campaign(load_campaign(tmp_path / "l.toml"), tmp_path / "out", progress=False, report=False)
+    assert [r["name"] for r in rows] == ["load_square_dob"]
+    assert rows[0]["duration"] == pytest.approx(3 * 8.0)  # 1.6 m at 0.2 m/s, three times
+    assert len(rows[0]["loop_rms_error_m"]) == 3
+    per_loop = read_json(tmp_path / "out" / "load_square_dob" / "metrics.json")["per_loop"]
+    assert rows[0]["loop_rms_error_m"] == [lp["rms_error_m"] for lp in per_loop]
+    md = (tmp_path / "out" / "summary.md").read_text()
+    assert "## RMS |e| per loop (mm)" in md and "| loop 1 | loop 2 | loop 3 |" in md

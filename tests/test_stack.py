@@ -246,6 +246,47 @@ def test_live_experiment_writes_the_offline_files_plus_the_recording(stack: dict
         assert keys.key(ROBOT, suffix) in topics
 
 
+def test_live_campaign_interrupted_keeps_the_recording_and_resumes(stack: dict[str, Any]) -> None:
+    import json
+
+    base = stack["dir"]
+    (base / "c.toml").write_text(
+        '[defaults]\nduration = 4.0\nsettle_s = 2.0\ncontrol_hz = 30.0\ndisturbance = "realistic"\n'
+        '[matrix]\ncontroller = ["dob", "nodob"]\n'
+    )
+    cmd = [sys.executable, "-m", "wmr", "campaign", "run", "c.toml", "--out", "out", "--live", "--robot", ROBOT,
+           "--connect", stack["endpoint"], "--no-report", "-q"]  # fmt: skip
+    out = base / "out"
+    proc = subprocess.Popen(cmd, cwd=base, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        partial = lambda: [p for p in out.glob(".nodob.partial-*") if (p / "run.mcap").exists()]  # noqa: E731
+        wait_until(lambda: (out / "dob" / "metrics.json").exists() and bool(partial()), 40, "second run recording")
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+        proc.communicate()
+    assert proc.returncode == 130, err
+    first = (out / "dob" / "metrics.json").read_bytes()
+    assert json.loads(first)["interrupted"] is False
+    stopped = json.loads((out / "nodob" / "metrics.json").read_text())
+    assert stopped["interrupted"] is True and (out / "nodob" / "run.mcap").stat().st_size > 0  # what was recorded
+    assert json.loads((out / "summary.json").read_text())["finished_runs"] == 1
+
+    again = subprocess.run(cmd, cwd=base, capture_output=True, text=True, timeout=60)
+    assert again.returncode == 0, again.stderr
+    assert "resuming: 1 of 2 runs" in again.stderr and "nodob.previous-1" in again.stderr
+    assert (out / "dob" / "metrics.json").read_bytes() == first  # not run again
+    assert json.loads((out / "nodob.previous-1" / "metrics.json").read_text())["interrupted"] is True
+    redone = json.loads((out / "nodob" / "metrics.json").read_text())
+    assert redone["interrupted"] is False and redone["finite"] is True
+    assert json.loads((out / "nodob" / "config.json").read_text())["live"]["robot"] == ROBOT
+    summary = json.loads((out / "summary.json").read_text())
+    assert (summary["finished_runs"], summary["interrupted"]) == (2, False)
+    assert [r["name"] for r in summary["runs"]] == ["dob", "nodob"]
+
+
 def test_live_experiment_without_a_stack_fails_cleanly(zenoh_router: str, tmp_path: Path) -> None:
     out = tmp_path / "live"
     done = subprocess.run(

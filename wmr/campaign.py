@@ -3,36 +3,72 @@
 File format (see ``experiments/paper.toml``)::
 
     description = "what this campaign shows"
+    repetitions = 3       # optional: every run 3 times, seeds defaults.seed + 0, 1, 2
     [defaults]            # any ExperimentConfig field, applied to every run
     duration = 120
     [defaults.controller_params]
     delta = 0.01
-    [matrix]              # every combination of these lists is one run
+    [matrix]              # every combination of the lists is one run; scalars are fixed
     trajectory = ["circle", "eight"]
     controller = ["dob", "nodob"]
     [[runs]]              # optional extra single runs (overrides on the defaults)
     trajectory = "square"
+
+``[[matrix]]`` (an array of tables) gives several matrices; ``name = "load"`` in one puts
+``load_`` before its folder names. Besides the ExperimentConfig fields every table takes
+``loops`` and ``settle_loops``: the run's length and its settling time in whole loops of
+its trajectory (they replace ``duration`` and ``settle_s``).
+
+Runs go to ``OUT/<name>/``, each folder complete or absent (see :mod:`wmr.experiment`). A
+campaign folder remembers its plan in ``campaign.json``; running the same command again
+resumes: a run whose folder holds metrics for the same resolved configuration is not run
+again, so an interrupted or crashed campaign continues where it stopped. ``force`` redoes
+every run. ``summary.json`` and ``summary.md`` are rewritten after every run; runs that
+differ only in their seed form a *cell* with mean and spread; ``comparison.png`` plots the
+steady error against the payload per controller.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import errno
+import fcntl
 import itertools
+import json
 import math
+import os
 import re
+import shutil
+import statistics
 import sys
 import tomllib
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from wmr.errors import ConfigError
-from wmr.experiment import check_out_dir, json_ready, run_experiment, write_json
+from wmr.experiment import json_ready, run_experiment
 from wmr.metrics import SUMMARY_FIELDS
 from wmr.sim import ExperimentConfig, resolve
 
 _FIELDS = {f.name for f in dataclasses.fields(ExperimentConfig)} - {"robot", "motor", "inner_loop"}
+_LOOP_KEYS = {"loops", "settle_loops"}
+_TOP_KEYS = {"description", "defaults", "matrix", "runs", "repetitions"}
+MANIFEST = "campaign.json"
+#: Metrics summarised per cell (mean, spread) in summary.json and summary.md.
+CELL_METRICS = (
+    "steady_rms_error_m",
+    "steady_max_error_m",
+    "rms_error_m",
+    "max_error_m",
+    "max_cmd_step_rad_s",
+    "steady_saturation_fraction",
+)
+
+#: Runs one planned run into the given (new or replaceable) folder and returns its metrics.
+Runner = Callable[["PlannedRun", Path, bool], dict[str, Any]]
 
 
 @dataclass(frozen=True)
@@ -40,6 +76,11 @@ class PlannedRun:
     name: str  #: folder name inside the campaign folder
     config: ExperimentConfig
     labels: dict[str, Any]  #: the values that vary across the campaign
+    cell: str = ""  #: runs that differ only in their seed share a cell (default: ``name``)
+
+    @property
+    def cell_name(self) -> str:
+        return self.cell or self.name
 
 
 @dataclass(frozen=True)
@@ -47,6 +88,7 @@ class Campaign:
     source: str
     description: str
     runs: tuple[PlannedRun, ...]
+    repetitions: int = 1
 
 
 def _label(key: str, value: Any) -> str:
@@ -56,26 +98,79 @@ def _label(key: str, value: Any) -> str:
         return f"{value:g}hz"
     if key == "seed":
         return f"seed{value}"
+    if key in _LOOP_KEYS:
+        return f"{value:g}{key.replace('_', '-')}"
     if isinstance(value, float):
         return f"{key}{value:g}"
     text = str(value)
     return re.sub(r"[^A-Za-z0-9.+-]+", "-", Path(text).stem if "/" in text else text)
 
 
+def _whole(source: str, where: str, key: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0 or not math.isfinite(value):
+        raise ConfigError(f"{source}: {where}: {key} must be a positive number of loops, got {value!r}")
+    return float(value)
+
+
 def _config(source: str, where: str, values: Mapping[str, Any]) -> ExperimentConfig:
-    unknown = set(values) - _FIELDS
+    unknown = set(values) - _FIELDS - _LOOP_KEYS
     if unknown:
-        raise ConfigError(f"{source}: {where}: unknown keys {sorted(unknown)}; allowed: {sorted(_FIELDS)}")
-    kw = dict(values)
+        allowed = sorted(_FIELDS | _LOOP_KEYS)
+        raise ConfigError(f"{source}: {where}: unknown keys {sorted(unknown)}; allowed: {allowed}")
+    kw = {k: v for k, v in values.items() if k not in _LOOP_KEYS}
     if "initial_offset" in kw:
         kw["initial_offset"] = tuple(kw["initial_offset"])
     try:
         cfg = ExperimentConfig(**kw)
+        loops = {k: _whole(source, where, k, values[k]) for k in _LOOP_KEYS if k in values}
+        if loops:
+            period = resolve(cfg).trajectory.period
+            if period is None:
+                raise ConfigError(f"{source}: {where}: {sorted(loops)} need a looping trajectory, not {cfg.trajectory}")
+            if "loops" in loops:
+                cfg = dataclasses.replace(cfg, duration=loops["loops"] * period)
+            if "settle_loops" in loops:
+                cfg = dataclasses.replace(cfg, settle_s=loops["settle_loops"] * period)
     except ConfigError as exc:
-        raise ConfigError(f"{source}: {where}: {exc}") from None
+        text = str(exc)
+        raise ConfigError(text if text.startswith(source) else f"{source}: {where}: {text}") from None
     except TypeError as exc:
         raise ConfigError(f"{source}: {where}: {exc}") from None
     return cfg
+
+
+def _matrix_blocks(source: str, matrix: Any) -> list[tuple[str, dict[str, Any]]]:
+    if isinstance(matrix, dict):
+        return [("matrix", matrix)] if matrix else []
+    if isinstance(matrix, list) and all(isinstance(m, dict) for m in matrix):
+        return [(f"matrix[{i}]", m) for i, m in enumerate(matrix)]
+    raise ConfigError(f"{source}: matrix must be a table or a list of tables")
+
+
+def _plan_matrix(source: str, where: str, block: dict[str, Any], defaults: dict[str, Any]) -> list[PlannedRun]:
+    block = dict(block)
+    prefix = block.pop("name", "")
+    if not isinstance(prefix, str) or (prefix and not _label("name", prefix)):
+        raise ConfigError(f"{source}: {where}.name must be a short text, got {prefix!r}")
+    for key, values in block.items():
+        if isinstance(values, list) and not values:
+            raise ConfigError(f"{source}: {where}.{key} must be a non-empty list")
+    lists = {k: v for k, v in block.items() if isinstance(v, list) and k != "initial_offset"}
+    fixed = {k: v for k, v in block.items() if k not in lists}
+    keys = list(lists)
+    varying = [k for k in keys if len(lists[k]) > 1] or keys
+    planned = []
+    for combo in itertools.product(*(lists[k] for k in keys)):
+        labels = dict(zip(keys, combo, strict=True))
+        desc = ", ".join(f"{k}={v}" for k, v in labels.items()) or "fixed values"
+        cfg = _config(source, f"{where} {desc}", {**defaults, **fixed, **labels})
+        parts = [_label(k, labels[k]) for k in varying]
+        name = "_".join(([_label("name", prefix)] if prefix else []) + parts) or "run"
+        cell = "_".join(
+            ([_label("name", prefix)] if prefix else []) + [_label(k, labels[k]) for k in varying if k != "seed"]
+        )
+        planned.append(PlannedRun(name, cfg, {**fixed, **labels}, cell or "all"))
+    return planned
 
 
 def load_campaign(path: str | Path) -> Campaign:
@@ -88,25 +183,23 @@ def load_campaign(path: str | Path) -> Campaign:
         raise ConfigError(f"campaign file {source}: {exc.strerror}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"campaign file {source}: {exc}") from None
-    unknown = set(data) - {"description", "defaults", "matrix", "runs"}
+    except UnicodeDecodeError:
+        raise ConfigError(f"campaign file {source}: not a UTF-8 text file") from None
+    unknown = set(data) - _TOP_KEYS
     if unknown:
-        raise ConfigError(f"{source}: unknown top-level keys {sorted(unknown)}")
-    for key, kind in (("defaults", dict), ("matrix", dict), ("runs", list)):
+        raise ConfigError(f"{source}: unknown top-level keys {sorted(unknown)}; allowed: {sorted(_TOP_KEYS)}")
+    for key, kind in (("defaults", dict), ("runs", list)):
         if key in data and not isinstance(data[key], kind):
             raise ConfigError(f"{source}: {key} must be a {'table' if kind is dict else 'list of tables'}")
+    reps = data.get("repetitions", 1)
+    if isinstance(reps, bool) or not isinstance(reps, int) or reps < 1:
+        raise ConfigError(f"{source}: repetitions must be a whole number >= 1, got {reps!r}")
     defaults = dict(data.get("defaults", {}))
-    matrix = data.get("matrix", {})
-    for key, values in matrix.items():
-        if not isinstance(values, list) or not values:
-            raise ConfigError(f"{source}: matrix.{key} must be a non-empty list")
-    keys = list(matrix)
     planned: list[PlannedRun] = []
-    if keys:
-        for combo in itertools.product(*(matrix[k] for k in keys)):
-            labels = dict(zip(keys, combo, strict=True))
-            cfg = _config(source, "matrix " + ", ".join(f"{k}={v}" for k, v in labels.items()), {**defaults, **labels})
-            varying = [k for k in keys if len(matrix[k]) > 1] or keys
-            planned.append(PlannedRun("_".join(_label(k, labels[k]) for k in varying), cfg, labels))
+    for where, block in _matrix_blocks(source, data.get("matrix", {})):
+        if reps > 1 and isinstance(block.get("seed"), list):
+            raise ConfigError(f"{source}: {where}.seed is a list and repetitions = {reps}; use one or the other")
+        planned += _plan_matrix(source, where, block, defaults)
     for i, extra in enumerate(data.get("runs", [])):
         if not isinstance(extra, dict):
             raise ConfigError(f"{source}: runs[{i}] must be a table")
@@ -118,6 +211,17 @@ def load_campaign(path: str | Path) -> Campaign:
         planned.append(PlannedRun(_label("name", name), cfg, {"name": name, **extra}))
     if not planned:
         raise ConfigError(f"{source}: no runs (add a [matrix] or [[runs]])")
+    if reps > 1:
+        planned = [
+            PlannedRun(
+                f"{p.name}_seed{p.config.seed + i}",
+                dataclasses.replace(p.config, seed=p.config.seed + i),
+                {**p.labels, "seed": p.config.seed + i},
+                p.name,
+            )
+            for p in planned
+            for i in range(reps)
+        ]
     names = [p.name for p in planned]
     dupes = sorted({n for n in names if names.count(n) > 1})
     if dupes:
@@ -127,7 +231,81 @@ def load_campaign(path: str | Path) -> Campaign:
             resolve(p.config)
         except ConfigError as exc:
             raise ConfigError(f"{source}: run {p.name}: {exc}") from None
-    return Campaign(source, str(data.get("description", "")), tuple(planned))
+    return Campaign(source, str(data.get("description", "")), tuple(planned), reps)
+
+
+# --- running, resuming ---------------------------------------------------------------------
+
+
+def offline_runner(p: PlannedRun, folder: Path, report: bool) -> dict[str, Any]:
+    """The default runner: simulate faster than real time (:func:`wmr.experiment.run_experiment`)."""
+    return run_experiment(p.config, folder, force=True, report=report)
+
+
+def planned_config(p: PlannedRun) -> dict[str, Any]:
+    """The resolved configuration a finished run's ``config.json`` holds, normalised as JSON."""
+    return json.loads(json.dumps(json_ready(resolve(p.config).to_dict())))
+
+
+def finished_metrics(p: PlannedRun, folder: Path) -> dict[str, Any] | None:
+    """The metrics of a complete, uninterrupted run of exactly ``p`` in ``folder``, else None."""
+    try:
+        config = json.loads((folder / "config.json").read_text())
+        metrics = json.loads((folder / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(config, dict) or not isinstance(metrics, dict) or metrics.get("interrupted"):
+        return None
+    config.pop("live", None)
+    return metrics if config == planned_config(p) else None
+
+
+@contextlib.contextmanager
+def _locked(out: Path) -> Iterator[None]:
+    """Hold ``out/.lock`` so two campaign processes never write into the same folder."""
+    with open(out / ".lock", "w") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            if exc.errno in (errno.EAGAIN, errno.EACCES):
+                raise ConfigError(f"--out {out}: another `wmr campaign run` is writing to this folder") from None
+            raise
+        yield
+
+
+def check_campaign_dir(out: Path, campaign: Campaign, mode: str, force: bool) -> None:
+    """Refuse a folder that is not this kind of campaign's; clear what a killed run left."""
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: exists and is not a folder")
+    if not out.is_dir() or force:
+        return
+    manifest = out / MANIFEST
+    if not manifest.exists():
+        if any(p.name != ".lock" for p in out.iterdir()):
+            raise ConfigError(
+                f"--out {out}: folder exists, is not empty and holds no campaign ({MANIFEST}); "
+                "use another folder or --force"
+            )
+        return
+    try:
+        previous = json.loads(manifest.read_text())
+        previous_mode = previous["mode"]
+    except (OSError, ValueError, KeyError, TypeError):
+        raise ConfigError(f"--out {out}: {MANIFEST} is unreadable; use another folder or --force") from None
+    if previous_mode != mode:
+        raise ConfigError(
+            f"--out {out}: holds a {previous_mode} campaign, this one is {mode}; use another folder or --force"
+        )
+
+
+def _set_aside(folder: Path) -> Path:
+    """Rename a recorded run's folder to ``NAME.previous-N``: a recording is never overwritten."""
+    for n in itertools.count(1):
+        target = folder.with_name(f"{folder.name}.previous-{n}")
+        if not target.exists():
+            folder.rename(target)
+            return target
+    raise AssertionError("unreachable")
 
 
 def run_campaign(
@@ -138,33 +316,85 @@ def run_campaign(
     progress: bool = True,
     report: bool = True,
     on_run: Callable[[PlannedRun, dict[str, Any]], None] | None = None,
+    runner: Runner = offline_runner,
+    mode: str = "offline",
+    log: Callable[[str], None] | None = None,
 ) -> list[dict[str, Any]]:
-    """Run every planned run into ``out/<name>/`` and write ``summary.json`` and ``summary.md``.
+    """Run every planned run into ``out/<name>/``; write ``summary.json``, ``summary.md``, ``comparison.png``.
 
-    On Ctrl-C the finished runs stay, the summary of what finished is written (marked
-    interrupted) and KeyboardInterrupt is re-raised.
+    Resumes a campaign folder of the same ``mode``: runs already finished with the same resolved
+    configuration are skipped (``force`` redoes them). On Ctrl-C the finished runs stay, the
+    summary of what finished is written (marked interrupted) and KeyboardInterrupt is re-raised.
+    Raises ConfigError before running anything if ``out`` cannot be used.
     """
-    check_out_dir(out, force)
+    log = log or (lambda text: print(text, file=sys.stderr))
+    check_campaign_dir(out, campaign, mode, force)
     out.mkdir(parents=True, exist_ok=True)
-    rows: list[dict[str, Any]] = []
-    bar = _progress_bar(len(campaign.runs), progress)
-    interrupted = False
-    try:
-        for p in campaign.runs:
-            bar.set_postfix_str(p.name)
-            metrics = run_experiment(p.config, out / p.name, force=True, report=report)
-            row = {"name": p.name, **_config_summary(p.config), **{k: v for k, v in metrics.items() if k != "per_loop"}}
-            rows.append(row)
-            if on_run:
-                on_run(p, metrics)
-            bar.update(1)
-    except KeyboardInterrupt:
-        interrupted = True
-        raise
-    finally:
-        bar.close()
-        write_summary(out, campaign, rows, interrupted)
-    return rows
+    with _locked(out):
+        log(f"{len(campaign.runs)} {mode} runs from {campaign.source} -> {out}/")
+        for stale in out.glob(".*.partial-*"):  # left by a killed process (SIGKILL, power loss)
+            shutil.rmtree(stale, ignore_errors=True)
+        _write_atomic(
+            out / MANIFEST,
+            json.dumps(
+                {
+                    "campaign": campaign.source,
+                    "mode": mode,
+                    "description": campaign.description,
+                    "repetitions": campaign.repetitions,
+                    "runs": [p.name for p in campaign.runs],
+                },
+                indent=2,
+            )
+            + "\n",
+        )
+        done: dict[str, dict[str, Any]] = {}
+        if not force:
+            for p in campaign.runs:
+                metrics = finished_metrics(p, out / p.name)
+                if metrics is not None:
+                    done[p.name] = _row(p, metrics)
+        if done:
+            log(f"resuming: {len(done)} of {len(campaign.runs)} runs already finished in {out}/ (--force redoes them)")
+        bar = _progress_bar(len(campaign.runs), progress)
+        bar.update(len(done))
+        interrupted = False
+        try:
+            for p in campaign.runs:
+                if p.name in done:
+                    continue
+                folder = out / p.name
+                if (folder / "run.mcap").exists():  # a live run to redo (interrupted, or planned differently)
+                    log(f"{p.name}: the earlier recording is kept as {_set_aside(folder).name}/")
+                bar.set_postfix_str(p.name)
+                metrics = runner(p, folder, report)
+                if metrics.get("interrupted"):  # a live run stopped by Ctrl-C: kept, not finished
+                    raise KeyboardInterrupt
+                done[p.name] = _row(p, metrics)
+                write_summary(out, campaign, _in_order(campaign, done), plot=False)
+                if on_run:
+                    on_run(p, metrics)
+                bar.update(1)
+        except KeyboardInterrupt:
+            interrupted = True
+            raise
+        finally:
+            bar.close()
+            write_summary(out, campaign, _in_order(campaign, done), interrupted, plot=report)
+    return _in_order(campaign, done)
+
+
+def _in_order(campaign: Campaign, done: Mapping[str, dict[str, Any]]) -> list[dict[str, Any]]:
+    return [done[p.name] for p in campaign.runs if p.name in done]
+
+
+def _row(p: PlannedRun, metrics: Mapping[str, Any]) -> dict[str, Any]:
+    row: dict[str, Any] = {"name": p.name, "cell": p.cell_name, **_config_summary(p.config)}
+    row.update({k: v for k, v in metrics.items() if k != "per_loop"})
+    loops = metrics.get("per_loop") or []
+    if len(loops) >= 2:
+        row["loop_rms_error_m"] = [lp.get("rms_error_m") for lp in loops]
+    return row
 
 
 def _progress_bar(total: int, enabled: bool) -> Any:
@@ -185,32 +415,97 @@ def _config_summary(cfg: ExperimentConfig) -> dict[str, Any]:
     }
 
 
-def write_summary(out: Path, campaign: Campaign, rows: list[dict[str, Any]], interrupted: bool = False) -> None:
-    """``summary.json`` (one row per finished run) and ``summary.md`` (a table of the same)."""
-    write_json(
-        out / "summary.json",
-        {
-            "campaign": campaign.source,
-            "description": campaign.description,
-            "planned_runs": len(campaign.runs),
-            "finished_runs": len(rows),
-            "interrupted": interrupted,
-            "runs": rows,
-        },
-    )
+def _write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` so a reader (or a crash) never sees half a file."""
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+# --- summaries -----------------------------------------------------------------------------
+
+
+def cell_stats(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One entry per cell (runs that differ only in their seed): n, and mean/std/min/max per metric.
+
+    ``std`` is the sample standard deviation (0 for a single run); runs whose value is missing
+    or not finite (a diverged run) are left out of that metric and counted in ``n_finite``.
+    """
+    cells: dict[str, list[dict[str, Any]]] = {}
+    for r in rows:
+        cells.setdefault(r.get("cell", r["name"]), []).append(r)
+    out = []
+    for name, members in cells.items():
+        first = members[0]
+        entry: dict[str, Any] = {
+            "cell": name,
+            **{k: first[k] for k in ("trajectory", "controller", "disturbance", "load_kg", "control_hz", "duration")},
+            "n": len(members),
+            "seeds": [m["seed"] for m in members],
+            "n_finite": sum(bool(m.get("finite")) for m in members),
+        }
+        for key in CELL_METRICS:
+            vals = [float(m[key]) for m in members if isinstance(m.get(key), (int, float)) and math.isfinite(m[key])]
+            entry[key] = (
+                {
+                    "mean": statistics.fmean(vals),
+                    "std": statistics.stdev(vals) if len(vals) > 1 else 0.0,
+                    "min": min(vals),
+                    "max": max(vals),
+                }
+                if vals
+                else None
+            )
+        out.append(entry)
+    return out
+
+
+def write_summary(
+    out: Path, campaign: Campaign, rows: list[dict[str, Any]], interrupted: bool = False, *, plot: bool = False
+) -> None:
+    """``summary.json`` (one row per finished run, one entry per cell) and ``summary.md``.
+
+    With ``plot``, also ``comparison.png`` (steady error against payload per controller).
+    """
+    cells = cell_stats(rows)
+    summary = {
+        "campaign": campaign.source,
+        "description": campaign.description,
+        "planned_runs": len(campaign.runs),
+        "finished_runs": len(rows),
+        "interrupted": interrupted,
+        "repetitions": campaign.repetitions,
+        "runs": rows,
+        "cells": cells,
+    }
+    _write_atomic(out / "summary.json", json.dumps(json_ready(summary), indent=2, allow_nan=False) + "\n")
     lines = [f"# Campaign `{campaign.source}`", ""]
     if campaign.description:
-        lines += [campaign.description, ""]
-    if interrupted:
-        lines += [f"**Interrupted:** {len(rows)} of {len(campaign.runs)} runs finished.", ""]
+        lines += [campaign.description.strip(), ""]
+    if interrupted or len(rows) < len(campaign.runs):
+        state = "Interrupted" if interrupted else "In progress"
+        lines += [f"**{state}:** {len(rows)} of {len(campaign.runs)} runs finished.", ""]
+    if any(c["n"] > 1 for c in cells):
+        lines += ["## Cells (mean ± sample std over repetitions, [min, max])", "", *cell_table(cells), ""]
+        lines += ["## Runs", ""]
     lines += summary_table(rows)
-    (out / "summary.md").write_text("\n".join(lines) + "\n")
+    looped = [r for r in rows if r.get("loop_rms_error_m")]
+    if looped:
+        lines += ["", "## RMS |e| per loop (mm)", "", *loop_table(looped)]
+    if plot and rows:
+        from wmr.report import write_comparison
+
+        tmp = out / f".comparison.png.tmp-{os.getpid()}"
+        write_comparison(cells, tmp, f"Campaign {Path(campaign.source).name}")
+        os.replace(tmp, out / "comparison.png")
+        lines += ["", "![steady error against payload](comparison.png)"]
+    _write_atomic(out / "summary.md", "\n".join(lines) + "\n")
 
 
 def summary_table(rows: Iterable[dict[str, Any]]) -> list[str]:
     """A Markdown table, one row per run; the best steady RMS error of each cell in bold."""
     rows = list(rows)
-    cell_keys = ("trajectory", "disturbance", "load_kg", "control_hz")
+    cell_keys = ("trajectory", "disturbance", "load_kg", "control_hz", "duration")
     best: dict[tuple[Any, ...], float] = {}
     for r in rows:
         key = tuple(r[k] for k in cell_keys)
@@ -234,6 +529,35 @@ def summary_table(rows: Iterable[dict[str, Any]]) -> list[str]:
         if not r.get("finite", True):
             cells[4] += " (diverged)"
         lines.append("| " + " | ".join(_md(c) for c in cells) + " |")
+    return lines
+
+
+def cell_table(cells: Iterable[dict[str, Any]]) -> list[str]:
+    """A Markdown table, one row per cell: n and mean ± std [min, max] of the steady errors."""
+    head = ["cell", "controller", "load (kg)", "n", "steady RMS |e| (mm)", "steady max |e| (mm)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for c in cells:
+        row = [str(c["cell"]), str(c["controller"]), f"{c['load_kg']:g}", f"{c['n_finite']}/{c['n']}"]
+        for key in ("steady_rms_error_m", "steady_max_error_m"):
+            s = c.get(key)
+            row.append(
+                "–"
+                if s is None
+                else f"{_fmt(s['mean'], 1e3)} ± {_fmt(s['std'], 1e3)} [{_fmt(s['min'], 1e3)}, {_fmt(s['max'], 1e3)}]"
+            )
+        lines.append("| " + " | ".join(_md(x) for x in row) + " |")
+    return lines
+
+
+def loop_table(rows: Iterable[dict[str, Any]]) -> list[str]:
+    """A Markdown table of each multi-loop run's RMS error loop by loop (is every loop alike?)."""
+    rows = list(rows)
+    n = max(len(r["loop_rms_error_m"]) for r in rows)
+    head = ["run", *(f"loop {i + 1}" for i in range(n))]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        vals = [_fmt(v, 1e3) for v in r["loop_rms_error_m"]] + [""] * (n - len(r["loop_rms_error_m"]))
+        lines.append("| " + " | ".join(_md(x) for x in [str(r["name"]), *vals]) + " |")
     return lines
 
 

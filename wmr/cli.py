@@ -26,6 +26,17 @@ examples:
 writes config.json, metrics.json, timeseries.csv and report.png into --out.
 """
 
+EPILOG_CAMPAIGN = """\
+examples:
+  wmr campaign run experiments/paper.toml --out runs/paper          # offline, ~1.5 min
+  wmr campaign run experiments/noise.toml --out runs/noise          # 5 seeds per cell: mean and spread
+  wmr campaign run experiments/paper.toml --out runs/live --live    # through `wmr up`, in real time
+
+An interrupted campaign (Ctrl-C, kill, a crash) resumes when the same command runs again: finished
+runs are kept and skipped; --force redoes them. Writes one folder per run, summary.md, summary.json
+and comparison.png (steady error against payload per controller) into --out.
+"""
+
 
 def _key_values(items: Sequence[str] | None, flag: str) -> dict[str, Any]:
     out: dict[str, Any] = {}
@@ -147,16 +158,32 @@ def format_metrics(m: dict[str, Any]) -> str:
 
 
 def cmd_campaign_run(a: argparse.Namespace) -> int:
-    from wmr.campaign import load_campaign, run_campaign
-    from wmr.experiment import check_out_dir
+    from wmr.campaign import check_campaign_dir, load_campaign, run_campaign
 
     campaign = load_campaign(Path(a.file))
     out = Path(a.out)
-    check_out_dir(out, a.force)  # before the banner, so a refusal is one line
-    print(f"{len(campaign.runs)} runs from {a.file} -> {out}/", file=sys.stderr)
-    rows = run_campaign(campaign, out, force=a.force, progress=not a.quiet, report=not a.no_report)
+    mode = "live" if a.live else "offline"
+    check_campaign_dir(out, campaign, mode, a.force)  # before connecting to a stack
+    _sigterm_as_interrupt()  # `kill` or `docker stop` ends a campaign the way Ctrl-C does
+    kw: dict[str, Any] = {"force": a.force, "progress": not a.quiet, "report": not a.no_report, "mode": mode}
+    if a.live:
+        from services.live_experiment import LiveRunner
+
+        with LiveRunner(a.connect, a.robot, quiet=a.quiet) as runner:
+            rows = run_campaign(campaign, out, runner=runner, **kw)
+    else:
+        rows = run_campaign(campaign, out, **kw)
     print(f"wrote {out}/summary.md and {out}/summary.json ({len(rows)} runs)")
     return 0 if all(r.get("finite") for r in rows) else 1
+
+
+def _sigterm_as_interrupt() -> None:
+    import signal
+
+    def on_term(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_term)
 
 
 def cmd_list(a: argparse.Namespace) -> int:
@@ -244,12 +271,20 @@ def build_parser() -> argparse.ArgumentParser:
         "run",
         help="run every experiment of a campaign file",
         description="Run a campaign file (see experiments/paper.toml) into one folder per run plus summary.md/json.",
+        epilog=EPILOG_CAMPAIGN,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     cr.add_argument("file", help="campaign TOML file, e.g. experiments/paper.toml")
-    cr.add_argument("--out", required=True, help="campaign output folder")
-    cr.add_argument("--force", action="store_true", help="replace an existing output folder")
-    cr.add_argument("--no-report", action="store_true", help="skip report.png for each run")
+    cr.add_argument("--out", required=True, help="campaign output folder (run again to resume it)")
+    cr.add_argument("--force", action="store_true", help="redo every run, even those already finished in --out")
+    cr.add_argument("--no-report", action="store_true", help="skip report.png for each run and comparison.png")
     cr.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    live = cr.add_argument_group("live campaigns (through the running stack, in real time)")
+    live.add_argument("--live", action="store_true", help="run every experiment through the stack started by `wmr up`")
+    live.add_argument("--robot", default=os.environ.get("WMR_ROBOT", "sim"), help="robot name (default sim)")
+    live.add_argument(
+        "--connect", default=os.environ.get("WMR_CONNECT", "tcp/127.0.0.1:7447"), help="zenoh router endpoint"
+    )
     cr.set_defaults(func=cmd_campaign_run)
 
     ls = sub.add_parser("list", help="list controllers, trajectories and disturbance profiles")

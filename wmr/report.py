@@ -225,3 +225,74 @@ def write_report(run: RunResult, metrics: dict[str, Any], path: pathlib.Path, ti
         fig.supxlabel("run diverged (non-finite values)", color="red", fontsize="large", fontweight="bold")
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=_DPI, format="png")
+
+
+# --- a campaign's comparison figure ----------------------------------------------------------
+
+_PANEL_KEYS = ("trajectory", "disturbance", "control_hz", "duration", "load_kg")
+
+
+def comparison_axis(cells: list[dict[str, Any]]) -> str | None:
+    """The x axis of the comparison: the payload if it varies, else the control rate, else none."""
+    for key in ("load_kg", "control_hz"):
+        if len({c[key] for c in cells}) > 1:
+            return key
+    return None
+
+
+def write_comparison(cells: list[dict[str, Any]], path: pathlib.Path, title: str) -> None:
+    """``comparison.png``: steady RMS error against the payload, one line per controller.
+
+    One panel per trajectory / disturbance (and rate or duration where those vary); each point
+    is a cell's mean (see :func:`wmr.campaign.cell_stats`) with a bar from its min to its max
+    over repetitions. When the payload is the same everywhere the x axis is the control rate,
+    and when neither varies, the controllers side by side. Diverged runs are left out (the summary table marks them).
+    """
+    xkey = comparison_axis(cells)
+    panel_keys = [
+        k for k in _PANEL_KEYS if k != xkey and (k in ("trajectory", "disturbance") or len({c[k] for c in cells}) > 1)
+    ]
+    panels: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
+    for c in cells:
+        panels.setdefault(tuple(c[k] for k in panel_keys), []).append(c)
+    n = len(panels)
+    ncols = min(n, 3)
+    nrows = math.ceil(n / ncols)
+    fig = Figure(figsize=(4.6 * ncols, 3.6 * nrows + 0.8), dpi=_DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    fig.suptitle(f"{title}: steady RMS tracking error", fontsize="x-large")
+    axs = np.atleast_1d(fig.subplots(nrows, ncols, squeeze=False)).ravel()
+    controllers = list(dict.fromkeys(c["controller"] for c in cells))
+    colours = {name: f"C{i % 10}" for i, name in enumerate(controllers)}
+    units = {"control_hz": " Hz", "duration": " s", "load_kg": " kg"}
+    for ax, (key, members) in zip(axs, panels.items(), strict=False):
+        ax.set_title(
+            " / ".join(f"{v:g}{units[k]}" if k in units else str(v) for k, v in zip(panel_keys, key, strict=True))
+        )
+        for i, name in enumerate(controllers):
+            pts = [c for c in members if c["controller"] == name and c.get("steady_rms_error_m")]
+            if not pts:
+                continue
+            pts.sort(key=lambda c: c[xkey] if xkey else 0.0)
+            x = np.array([c[xkey] if xkey else i for c in pts], dtype=float)
+            s = [c["steady_rms_error_m"] for c in pts]
+            y = 1e3 * np.array([v["mean"] for v in s])
+            spread = 1e3 * np.array([[v["mean"] - v["min"] for v in s], [v["max"] - v["mean"] for v in s]])
+            ax.errorbar(x, y, yerr=spread, marker="o", capsize=3, color=colours[name], label=name)
+        ax.set_yscale("log")
+        ax.set_ylabel("steady RMS |e| (mm)")
+        if xkey == "load_kg":
+            ax.set_xlabel("payload (kg)")
+        elif xkey == "control_hz":
+            ax.set_xscale("log")
+            ax.set_xlabel("control rate (Hz)")
+        else:
+            ax.set_xticks(range(len(controllers)), controllers, rotation=30, ha="right")
+        ax.grid(True, which="both", alpha=0.3)
+    for ax in axs[n:]:
+        ax.set_visible(False)
+    handles, labels = axs[0].get_legend_handles_labels()
+    if xkey is not None and handles:
+        fig.legend(handles, labels, loc="outside lower center", ncols=min(len(labels), 6))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=_DPI, format="png")
