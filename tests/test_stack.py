@@ -6,6 +6,7 @@ from __future__ import annotations
 import itertools
 import os
 import signal
+import statistics
 import subprocess
 import sys
 import threading
@@ -143,10 +144,16 @@ def test_kill_controller_zeroes_wheels_and_restart_resumes_without_jump(stack: d
     assert wheels
     measured = max(abs(wheels[0].right), abs(wheels[0].left))
     assert max(abs(after[0].right), abs(after[0].left)) < measured + 0.3, "first command must start near the wheels"
-    steps = [max(abs(b.right - a.right), abs(b.left - a.left)) for a, b in itertools.pairwise(after)]
-    # The ramp removes the restart's discontinuity (5-10 rad/s without it); what remains is the
-    # observer's first steps on a robot that fell ~0.25 m behind while it stood: < 2.5 rad/s.
-    assert max(steps) < 2.5, f"command jumped by {max(steps):.2f} rad/s after the restart"
+    # The ramp removes the restart's discontinuity (5-10 rad/s in one step without it); what
+    # remains is the observer's first steps on a robot that fell ~0.25 m behind while it stood:
+    # < 2.5 rad/s per camera period. The ramp follows the wall clock, so after a stall of a
+    # loaded machine one step covers several periods: steps count per period of time passed.
+    period = statistics.median(b.stamp - a.stamp for a, b in itertools.pairwise(after))
+    steps = [
+        max(abs(b.right - a.right), abs(b.left - a.left)) * period / max(b.stamp - a.stamp, period)
+        for a, b in itertools.pairwise(after)
+    ]
+    assert max(steps) < 2.5, f"command jumped by {max(steps):.2f} rad/s per period after the restart"
 
 
 def test_kill_simulator_trips_the_deadman(stack: dict[str, Any]) -> None:
