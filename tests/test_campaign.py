@@ -225,7 +225,7 @@ def test_paper_campaign_plans_the_simulations_and_the_load_experiments() -> None
     for r in load:
         period = resolve(r.config).trajectory.period
         assert period is not None
-        assert r.config.duration == pytest.approx(4 * period) and r.config.settle_s == pytest.approx(period)
+        assert r.config.duration == pytest.approx(4 * period, abs=0.01) and r.config.settle_s == pytest.approx(period)
         assert r.config.disturbance == "realistic"
 
 

@@ -127,8 +127,9 @@ def _config(source: str, where: str, values: Mapping[str, Any]) -> ExperimentCon
             period = resolve(cfg).trajectory.period
             if period is None:
                 raise ConfigError(f"{source}: {where}: {sorted(loops)} need a looping trajectory, not {cfg.trajectory}")
-            if "loops" in loops:
-                cfg = dataclasses.replace(cfg, duration=loops["loops"] * period)
+            if "loops" in loops:  # up to a whole control step, so the last loop is complete
+                steps = math.ceil(loops["loops"] * period * cfg.control_hz - 1e-6)
+                cfg = dataclasses.replace(cfg, duration=steps / cfg.control_hz)
             if "settle_loops" in loops:
                 cfg = dataclasses.replace(cfg, settle_s=loops["settle_loops"] * period)
     except ConfigError as exc:

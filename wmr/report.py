@@ -267,7 +267,7 @@ def write_comparison(cells: list[dict[str, Any]], path: pathlib.Path, title: str
     units = {"control_hz": " Hz", "duration": " s", "load_kg": " kg"}
     for ax, (key, members) in zip(axs, panels.items(), strict=False):
         ax.set_title(
-            " / ".join(f"{v:g}{units[k]}" if k in units else str(v) for k, v in zip(panel_keys, key, strict=True))
+            " / ".join(f"{v:.4g}{units[k]}" if k in units else str(v) for k, v in zip(panel_keys, key, strict=True))
         )
         for i, name in enumerate(controllers):
             pts = [c for c in members if c["controller"] == name and c.get("steady_rms_error_m")]
