@@ -457,3 +457,19 @@ def test_multi_loop_runs_report_every_loop(tmp_path: Path) -> None:
     assert rows[0]["loop_rms_error_m"] == [lp["rms_error_m"] for lp in per_loop]
     md = (tmp_path / "out" / "summary.md").read_text()
     assert "## RMS |e| per loop (mm)" in md and "| loop 1 | loop 2 | loop 3 |" in md
+
+
+def test_gains_set_by_the_campaign_tell_a_controller_apart(tmp_path: Path) -> None:
+    (tmp_path / "g.toml").write_text(
+        '[defaults]\nduration = 2.0\nsettle_s = 1.0\n[[runs]]\nname = "paper-gains"\n'
+        '[[runs]]\nname = "low-L"\ncontroller_params = { L1 = 20.0, L2 = 20.0 }\n'
+    )
+    rows = run_campaign(load_campaign(tmp_path / "g.toml"), tmp_path / "out", progress=False, report=False)
+    assert [r["controller_params"] for r in rows] == [{}, {"L1": 20.0, "L2": 20.0}]
+    table = [
+        md_cells(line) for line in (tmp_path / "out" / "summary.md").read_text().splitlines() if line.startswith("| ")
+    ]
+    col = table[0].index("controller")
+    assert [row[col] for row in table[1:]] == ["dob", "dob L1=20 L2=20"]
+    cells = read_json(tmp_path / "out" / "summary.json")["cells"]
+    assert [c["controller_params"] for c in cells] == [{}, {"L1": 20.0, "L2": 20.0}]

@@ -408,6 +408,7 @@ def _config_summary(cfg: ExperimentConfig) -> dict[str, Any]:
     return {
         "trajectory": cfg.trajectory,
         "controller": cfg.controller,
+        "controller_params": dict(cfg.controller_params),
         "disturbance": cfg.disturbance,
         "load_kg": cfg.load_kg,
         "control_hz": cfg.control_hz,
@@ -441,6 +442,7 @@ def cell_stats(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
         entry: dict[str, Any] = {
             "cell": name,
             **{k: first[k] for k in ("trajectory", "controller", "disturbance", "load_kg", "control_hz", "duration")},
+            "controller_params": first.get("controller_params", {}),
             "n": len(members),
             "seeds": [m["seed"] for m in members],
             "n_finite": sum(bool(m.get("finite")) for m in members),
@@ -521,7 +523,7 @@ def summary_table(rows: Iterable[dict[str, Any]]) -> list[str]:
             str(r["disturbance"]),
             f"{r['load_kg']:g}",
             f"{r['control_hz']:g}",
-            str(r["controller"]),
+            controller_label(r),
         ]
         for field, _, scale in SUMMARY_FIELDS:
             cells.append(_fmt(r.get(field), scale))
@@ -538,7 +540,7 @@ def cell_table(cells: Iterable[dict[str, Any]]) -> list[str]:
     head = ["cell", "controller", "load (kg)", "n", "steady RMS |e| (mm)", "steady max |e| (mm)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for c in cells:
-        row = [str(c["cell"]), str(c["controller"]), f"{c['load_kg']:g}", f"{c['n_finite']}/{c['n']}"]
+        row = [str(c["cell"]), controller_label(c), f"{c['load_kg']:g}", f"{c['n_finite']}/{c['n']}"]
         for key in ("steady_rms_error_m", "steady_max_error_m"):
             s = c.get(key)
             row.append(
@@ -560,6 +562,14 @@ def loop_table(rows: Iterable[dict[str, Any]]) -> list[str]:
         vals = [_fmt(v, 1e3) for v in r["loop_rms_error_m"]] + [""] * (n - len(r["loop_rms_error_m"]))
         lines.append("| " + " | ".join(_md(x) for x in [str(r["name"]), *vals]) + " |")
     return lines
+
+
+def controller_label(row: Mapping[str, Any]) -> str:
+    """The controller's name with the gains the campaign set, e.g. ``dob L1=20 L2=20``."""
+    params = row.get("controller_params") or {}
+    return " ".join(
+        [str(row["controller"]), *(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in params.items())]
+    )
 
 
 def _md(text: str) -> str:

@@ -245,8 +245,9 @@ def write_comparison(cells: list[dict[str, Any]], path: pathlib.Path, title: str
 
     One panel per trajectory / disturbance (and rate or duration where those vary); each point
     is a cell's mean (see :func:`wmr.campaign.cell_stats`) with a bar from its min to its max
-    over repetitions. When the payload is the same everywhere the x axis is the control rate,
-    and when neither varies, the controllers side by side. Diverged runs are left out (the summary table marks them).
+    over repetitions; a controller run with other gains is a line of its own. When the payload
+    is the same everywhere the x axis is the control rate, and when neither varies, the
+    controllers side by side. Diverged runs are left out (the summary table marks them).
     """
     xkey = comparison_axis(cells)
     panel_keys = [
@@ -262,7 +263,9 @@ def write_comparison(cells: list[dict[str, Any]], path: pathlib.Path, title: str
     FigureCanvasAgg(fig)
     fig.suptitle(f"{title}: steady RMS tracking error", fontsize="x-large")
     axs = np.atleast_1d(fig.subplots(nrows, ncols, squeeze=False)).ravel()
-    controllers = list(dict.fromkeys(c["controller"] for c in cells))
+    from wmr.campaign import controller_label
+
+    controllers = list(dict.fromkeys(controller_label(c) for c in cells))
     colours = {name: f"C{i % 10}" for i, name in enumerate(controllers)}
     units = {"control_hz": " Hz", "duration": " s", "load_kg": " kg"}
     for ax, (key, members) in zip(axs, panels.items(), strict=False):
@@ -270,7 +273,7 @@ def write_comparison(cells: list[dict[str, Any]], path: pathlib.Path, title: str
             " / ".join(f"{v:.4g}{units[k]}" if k in units else str(v) for k, v in zip(panel_keys, key, strict=True))
         )
         for i, name in enumerate(controllers):
-            pts = [c for c in members if c["controller"] == name and c.get("steady_rms_error_m")]
+            pts = [c for c in members if controller_label(c) == name and c.get("steady_rms_error_m")]
             if not pts:
                 continue
             pts.sort(key=lambda c: c[xkey] if xkey else 0.0)
