@@ -16,6 +16,7 @@ import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.ticker import FuncFormatter
 
 from wmr.sim import COLUMNS, RunResult
 
@@ -283,6 +284,10 @@ def write_comparison(cells: list[dict[str, Any]], path: pathlib.Path, title: str
             spread = 1e3 * np.array([[v["mean"] - v["min"] for v in s], [v["max"] - v["mean"] for v in s]])
             ax.errorbar(x, y, yerr=spread, marker="o", capsize=3, color=colours[name], label=name)
         ax.set_yscale("log")
+        ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))  # 20, not 2x10^1
+        lo, hi = ax.get_ylim()
+        some = "123456789" if hi < 10 * lo else "25"  # within a decade, label every minor tick
+        ax.yaxis.set_minor_formatter(FuncFormatter(lambda v, _, some=some: f"{v:.3g}" if f"{v:.1g}"[0] in some else ""))
         ax.set_ylabel("steady RMS |e| (mm)")
         if xkey == "load_kg":
             ax.set_xlabel("payload (kg)")
