@@ -32,6 +32,8 @@ from wmr.messages import CommandReply, Message, decode, encode
 log = logging.getLogger("wmr")
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+#: env: a zenoh JSON5 file for every client or peer session that names none (TLS, user/password)
+ZENOH_CONFIG_ENV = "WMR_ZENOH_CONFIG"
 T = TypeVar("T", bound=Message)
 
 
@@ -57,12 +59,16 @@ class ZenohSettings:
 
 
 def zenoh_config(s: ZenohSettings) -> zenoh.Config:
-    """A zenoh.Config from ``s``: the file (if any), then our settings on top."""
-    if s.config_file:
+    """A zenoh.Config from ``s``: the file (if any; a client or peer without one takes the file
+    named by ``$WMR_ZENOH_CONFIG``, a router never does), then our settings on top."""
+    path = s.config_file
+    if not path and s.mode != "router":
+        path = os.environ.get(ZENOH_CONFIG_ENV) or None
+    if path:
         try:
-            cfg = zenoh.Config.from_file(s.config_file)
+            cfg = zenoh.Config.from_file(path)
         except Exception as exc:  # zenoh raises its own error type with the parser's message
-            raise ConfigError(f"zenoh config {s.config_file}: {exc}") from None
+            raise ConfigError(f"zenoh config {path}: {exc}") from None
     else:
         cfg = zenoh.Config()
     cfg.insert_json5("mode", json.dumps(s.mode))
@@ -83,7 +89,7 @@ def add_zenoh_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--listen", action="append", help="zenoh endpoint to listen on, repeatable")
     p.add_argument("--mode", choices=("client", "peer", "router"), help="zenoh mode (default client)")
-    p.add_argument("--zenoh-config", help="zenoh JSON5 config file applied before the flags")
+    p.add_argument("--zenoh-config", help=f"zenoh JSON5 config file applied before the flags (env {ZENOH_CONFIG_ENV})")
     p.add_argument("--log-level", default=os.environ.get("WMR_LOG", "INFO"), help="DEBUG, INFO, WARNING")
 
 

@@ -177,7 +177,9 @@ class Bot:
         consecutive 30 Hz states differ by more than the tolerance, so the last three count.
         """
         recent = [s for s in self.states if s.stamp <= cmd.stamp][-3:]
-        return any(abs(cmd.right - s.right) < RAMP_START_TOL and abs(cmd.left - s.left) < RAMP_START_TOL for s in recent)
+        return any(
+            abs(cmd.right - s.right) < RAMP_START_TOL and abs(cmd.left - s.left) < RAMP_START_TOL for s in recent
+        )
 
 
 def at_circle_start() -> tuple[float, float, float]:

@@ -8,8 +8,10 @@ moved on. Around that loop:
   (``services.motor_bridge.emulator``, the firmware's logic and PI) on a pseudo-terminal, run
   inside this loop at the PI rate: its encoders count the wheel angles, its voltages drive the
   motors. ``wmr motor_bridge --port <pty>`` talks to it; ``--pty-link PATH`` makes a symlink to
-  the pty there. The simulator then neither takes ``wheels/cmd`` nor publishes ``wheels/state``
-  (the bridge does, from the MCU's feedback); ``sim/unplug`` unplugs the pty for a while.
+  the pty there. ``--mcu-listen HOST:PORT`` serves the MCU's port on TCP instead, for a bridge
+  in another container or machine (``wmr motor_bridge --port socket://HOST:PORT``). The
+  simulator then neither takes ``wheels/cmd`` nor publishes ``wheels/state`` (the bridge does,
+  from the MCU's feedback); ``sim/unplug`` unplugs the port for a while.
 * ``wheels/cmd`` in (without ``--serial``): set-points clamped to the robot's ``wheel_speed_limit``; a failsafe zeroes
   them when no valid command came for ``cmd_timeout_s`` or the controller's liveliness token
   disappears (``command_source = "timeout"``) until a fresh command arrives;
@@ -44,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from services.motor_bridge.emulator import Encoders, McuConfig, McuEmulator, PtyPort
+from services.motor_bridge.emulator import Encoders, McuConfig, McuEmulator, PtyPort, TcpPort, parse_address
 from services.runtime import (
     Node,
     add_zenoh_args,
@@ -107,6 +109,7 @@ class SimulatorConfig:
     controller_service: str = "controller"  #: whose liveliness token ``alive/<name>`` is watched
     serial: bool = False  #: wheels driven by an emulated MCU on a pty (see module doc)
     pty_link: str = ""  #: with serial: symlink to the pty's slave made here
+    mcu_listen: str = ""  #: with serial: serve the MCU's port on TCP at HOST:PORT instead of a pty
     mcu_baud: int = 115200  #: the emulated MCU's UART baud rate
     mcu_ticks_per_rev: int = 76600  #: encoder counts per wheel revolution
     mcu_feedback_hz: int = 100  #: the MCU's feedback rate
@@ -126,6 +129,15 @@ class SimulatorConfig:
                 raise ConfigError(f"{name} ({getattr(self, name)}) cannot exceed physics_hz ({self.physics_hz})")
         for name in ("mcu_baud", "mcu_ticks_per_rev", "mcu_feedback_hz"):
             require_positive(name, getattr(self, name))
+        if self.mcu_listen:
+            if not self.serial:
+                raise ConfigError("mcu_listen needs serial (--serial): it serves the emulated MCU's port")
+            if self.pty_link:
+                raise ConfigError("give pty_link or mcu_listen, not both: the MCU has one serial port")
+            try:
+                parse_address(self.mcu_listen)
+            except ValueError as exc:
+                raise ConfigError(f"mcu_listen: {exc}") from None
         if self.serial and (self.inner_loop.rate_hz % self.mcu_feedback_hz or self.mcu_feedback_hz > 1000):
             raise ConfigError(f"mcu_feedback_hz ({self.mcu_feedback_hz}) must divide inner_loop rate_hz")
         if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
@@ -170,6 +182,12 @@ SCALARS: dict[str, tuple[type, str, str]] = {
     "controller_service": (str, "--controller-service", "service whose liveliness token is watched"),
     "serial": (bool, "--serial", "drive the wheels through an emulated MCU on a pty (for wmr motor_bridge)"),
     "pty_link": (str, "--pty-link", "with --serial: make a symlink to the pty at this path"),
+    "mcu_listen": (
+        str,
+        "--mcu-listen",
+        "with --serial: serve the MCU's port on TCP at HOST:PORT instead of a pty "
+        "(the bridge opens socket://HOST:PORT)",
+    ),
     "mcu_baud": (int, "--mcu-baud", "with --serial: the emulated MCU's baud rate"),
     "mcu_ticks_per_rev": (int, "--mcu-ticks-per-rev", "with --serial: encoder counts per wheel revolution"),
     "mcu_feedback_hz": (int, "--mcu-feedback-hz", "with --serial: the MCU's feedback rate, Hz"),
@@ -404,7 +422,7 @@ class Simulator:
         self.put_state = None if cfg.serial else node.publisher("wheels/state")
         self.put_truth = node.publisher("sim/truth")
         self.mcu: McuEmulator | None = None
-        self.port: PtyPort | None = None
+        self.port: PtyPort | TcpPort | None = None
         if cfg.serial:
             self._make_mcu()
         self.restart(PlantPose(cfg.x0, cfg.y0, cfg.theta0))
@@ -424,6 +442,14 @@ class Simulator:
         self.encoders = Encoders(cfg.mcu_ticks_per_rev)
         self.mcu_every = self.consts.pi_every
         self.next_mcu_step = 0
+        if cfg.mcu_listen:
+            self.port = TcpPort(cfg.mcu_listen, cfg.mcu_baud)
+            try:
+                path = self.port.open()
+            except OSError as exc:
+                raise ConfigError(f"mcu_listen: cannot listen on {cfg.mcu_listen}: {exc.strerror or exc}") from None
+            log.info("emulated MCU on %s (TCP: wmr motor_bridge --port %s)", path, path)
+            return
         self.port = PtyPort(cfg.pty_link or None, cfg.mcu_baud)
         path = self.port.open()
         log.info("emulated MCU on %s%s at %d baud", path, f" (link {cfg.pty_link})" if cfg.pty_link else "",
@@ -452,11 +478,10 @@ class Simulator:
     def _watch_serial(self, on: bool) -> None:
         if self.port is None or not self.port.is_open:
             return
-        loop = asyncio.get_running_loop()
         if on:
-            loop.add_reader(self.port.master, self.on_serial)
+            self.port.watch(asyncio.get_running_loop(), self.on_serial)
         else:
-            loop.remove_reader(self.port.master)
+            self.port.unwatch()
 
     async def on_unplug(self, req: UnplugSerial) -> CommandReply:
         if self.port is None:
@@ -468,7 +493,11 @@ class Simulator:
         log.warning("serial port unplugged for %.2f s", req.seconds)
         unplugged = time.time()
         await asyncio.sleep(req.seconds)
-        path = self.port.open()
+        try:
+            path = self.port.open()
+        except OSError as exc:  # TCP: the address was taken while unplugged
+            log.error("serial port could not be plugged in again: %s", exc)
+            return CommandReply(ok=False, error=f"could not plug the serial port in again: {exc}")
         self._watch_serial(True)
         log.info("serial port plugged in again: %s", path)
         return CommandReply(ok=True, detail={"unplugged_at": unplugged, "replugged_at": time.time(), "path": path})

@@ -1,0 +1,50 @@
+# syntax=docker/dockerfile:1
+# One image for every process of the stack (wmr router, simulator, camera-sim, vision,
+# controller, motor_bridge, dashboard, record, ...): docker/compose.yaml picks the command.
+#
+#   docker build -t wmr-dob .            # from the repository root
+#   docker run --rm wmr-dob wmr --help
+#
+# Two stages: the first installs the project into a venv exactly as `make install` does (the
+# Makefile's $(STAMP) rule; tests/test_docker.py fails if the two drift apart), the second
+# copies only that venv onto a fresh base. Every dependency is a wheel (OpenCV is
+# opencv-python-headless, no libGL): no compiler and no extra system library in either stage.
+ARG PYTHON_IMAGE=python:3.11-slim-bookworm
+
+FROM ${PYTHON_IMAGE} AS build
+ENV PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PIP_NO_CACHE_DIR=1
+WORKDIR /src
+COPY pyproject.toml README.md ./
+COPY wmr ./wmr
+COPY services ./services
+COPY dashboard ./dashboard
+# make install: venv, upgrade pip, install the project (here from '.', not editable, no dev extras)
+RUN python3 -m venv /opt/venv
+RUN /opt/venv/bin/python -m pip install --quiet --upgrade pip
+RUN /opt/venv/bin/python -m pip install --quiet '.'
+
+FROM ${PYTHON_IMAGE}
+LABEL org.opencontainers.image.title="wmr-dob" \
+      org.opencontainers.image.description="Differential-drive robot trajectory tracking with a disturbance observer: the live stack over Zenoh" \
+      org.opencontainers.image.licenses="MIT"
+# A fixed, non-root user. Devices come in with compose's group_add (dialout, video by host gid).
+ARG WMR_UID=10001
+RUN groupadd --system --gid "${WMR_UID}" wmr \
+ && useradd --system --uid "${WMR_UID}" --gid wmr --home-dir /home/wmr --create-home --shell /usr/sbin/nologin wmr \
+ && install -d -o wmr -g wmr -m 0755 /recordings /state
+COPY --from=build /opt/venv /opt/venv
+ENV PATH=/opt/venv/bin:$PATH \
+    PYTHONUNBUFFERED=1 \
+    PYTHONDONTWRITEBYTECODE=1 \
+    MPLCONFIGDIR=/tmp/matplotlib \
+    WMR_CONNECT=tcp/127.0.0.1:7447 \
+    WMR_ROBOT=sim
+USER wmr
+WORKDIR /home/wmr
+# 7447 zenoh (plain TCP), 7448 zenoh over TLS (docker/zenoh/router-tls.json5), 8080 dashboard
+EXPOSE 7447 7448 8080
+# Without a service name `wmr health` checks that the router at $WMR_CONNECT answers (right for
+# `wmr router`); compose gives each service its own check on its liveliness token.
+HEALTHCHECK --interval=10s --timeout=5s --start-period=20s --retries=3 CMD ["wmr", "health", "--timeout", "3"]
+CMD ["wmr", "--help"]

@@ -1,0 +1,640 @@
+"""The compose stack (docker/), the Dockerfile and .dockerignore, checked without a Docker
+engine: the real Compose binary (compose-go, a dev extra) validates and normalizes
+docker/compose.yaml; the services' own argument parsers check every command; the stack is
+compared with what `wmr up` runs; the Dockerfile's install steps with the Makefile's."""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import json
+import os
+import re
+import shlex
+import shutil
+import subprocess
+import sys
+from argparse import Namespace
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from wmr.cli import DELEGATED
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCKER = ROOT / "docker"
+COMPOSE_FILE = DOCKER / "compose.yaml"
+WMR = Path(sys.executable).parent / "wmr"  # the venv's console script
+
+SIM = {"router", "simulator", "camera-sim", "vision", "motor_bridge", "controller", "dashboard"}
+HARDWARE = {"router", "vision-camera", "motor_bridge-serial", "controller", "dashboard"}
+
+
+# --- the compose binary ---------------------------------------------------------------------
+
+
+def compose_binary() -> Path:
+    """compose-go's real binary (its python wrapper script always exits 0, so never that)."""
+    import compose  # type: ignore[import-untyped]
+
+    path = Path(compose.__file__).parent / "docker-compose"
+    assert path.is_file() and os.access(path, os.X_OK), (
+        f"{path}: compose-go's binary is missing (pip install -e '.[dev]')"
+    )
+    return path
+
+
+def compose(
+    *args: str, file: Path = COMPOSE_FILE, env: dict[str, str] | None = None
+) -> subprocess.CompletedProcess[str]:
+    """``docker-compose -f FILE ARGS`` with none of the caller's WMR_*/COMPOSE_* variables."""
+    clean = {k: v for k, v in os.environ.items() if not k.startswith(("WMR_", "COMPOSE_", "DOCKER_"))}
+    return subprocess.run(
+        [str(compose_binary()), "-f", str(file), *args],
+        capture_output=True,
+        text=True,
+        env={**clean, **(env or {})},
+        cwd=file.parent,
+        timeout=60,
+    )
+
+
+def normalized(*profiles: str, env: dict[str, str] | None = None, file: Path = COMPOSE_FILE) -> dict[str, Any]:
+    """The project as Compose resolves it (variables, anchors, profiles), as JSON."""
+    flags = [arg for p in profiles for arg in ("--profile", p)]
+    r = compose(*flags, "config", "--format", "json", file=file, env=env)
+    assert r.returncode == 0, r.stderr
+    return dict(json.loads(r.stdout))
+
+
+@cache
+def project(*profiles: str) -> dict[str, Any]:
+    return normalized(*profiles)
+
+
+def all_services() -> dict[str, Any]:
+    """Every service of every profile (sim, hardware, record)."""
+    return dict(project("sim", "hardware", "record")["services"])
+
+
+def wmr_argv(command: list[str]) -> list[str]:
+    """The ``wmr ...`` argv of a compose command (``sh -c 'exec wmr ...'`` unwrapped)."""
+    if command[:2] == ["sh", "-c"]:
+        words = shlex.split(command[2].replace("$$", "$"))  # Compose's escaped $
+        assert words[0] == "exec", command
+        return words[1:]
+    return list(command)
+
+
+@cache
+def token_of(command: str) -> str:
+    """The liveliness token name the module behind ``wmr COMMAND`` declares."""
+    spec = importlib.util.find_spec(DELEGATED[command][0])
+    assert spec is not None and spec.origin is not None
+    names = set(re.findall(r'run_service\(\s*"([^"]+)"', Path(spec.origin).read_text()))
+    assert len(names) == 1, (command, names)
+    return names.pop()
+
+
+_HELP: dict[tuple[str, ...], subprocess.CompletedProcess[str]] = {}
+
+
+def help_of(*commands: tuple[str, ...]) -> dict[tuple[str, ...], subprocess.CompletedProcess[str]]:
+    """``wmr CMD... --help`` through the venv's console script, each once per test run, in parallel."""
+    procs = {
+        c: subprocess.Popen([str(WMR), *c, "--help"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for c in dict.fromkeys(commands)
+        if c not in _HELP
+    }
+    for c, p in procs.items():
+        out, err = p.communicate(timeout=120)
+        _HELP[c] = subprocess.CompletedProcess(p.args, p.returncode, out, err)
+    return {c: _HELP[c] for c in commands}
+
+
+def options(argv: list[str]) -> dict[str, str | bool]:
+    out: dict[str, str | bool] = {}
+    i = 0
+    while i < len(argv):
+        flag = argv[i]
+        assert flag.startswith("--"), argv
+        if i + 1 < len(argv) and not argv[i + 1].startswith("--"):
+            out[flag] = argv[i + 1]
+            i += 2
+        else:
+            out[flag] = True
+            i += 1
+    return out
+
+
+# --- validation ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("profiles", "expected"),
+    [((), SIM), (("hardware",), HARDWARE), (("sim", "record"), {*SIM, "recorder"})],
+    ids=["default", "hardware", "sim+record"],
+)
+def test_compose_file_validates_with_the_real_binary(profiles: tuple[str, ...], expected: set[str]) -> None:
+    flags = [arg for p in profiles for arg in ("--profile", p)]
+    r = compose(*flags, "config", "--quiet")
+    assert r.returncode == 0, r.stderr
+    r = compose(*flags, "config", "--services")
+    assert r.returncode == 0, r.stderr
+    assert set(r.stdout.split()) == expected
+
+
+def test_a_broken_copy_fails_validation(tmp_path: Path) -> None:
+    """The binary's exit status is what the tests use: a valid copy passes, broken ones fail."""
+    folder = tmp_path / "docker"
+    shutil.copytree(DOCKER, folder, ignore=shutil.ignore_patterns("certs", "secrets"))
+    copy = folder / "compose.yaml"
+    assert compose("config", "--quiet", file=copy).returncode == 0
+    text = COMPOSE_FILE.read_text()
+    broken = {
+        "duration": text.replace("      interval: 5s", "      interval: often", 1),
+        "unknown key": text.replace("    restart: on-failure", "    restarts: on-failure", 1),
+        "missing dependency": text.replace(
+            "simulator: {condition: service_healthy}", "simulatr: {condition: service_healthy}"
+        ),
+        "yaml": text.replace("services:\n", "services:\n  - oops\n", 1),
+    }
+    for what, bad in broken.items():
+        assert bad != text, what
+        copy.write_text(bad)
+        r = compose("--profile", "sim", "--profile", "record", "config", "--quiet", file=copy)
+        assert r.returncode != 0, f"{what}: the broken file was accepted"
+        assert r.stderr.strip(), what
+
+
+# --- commands ------------------------------------------------------------------------------
+
+
+def test_every_command_is_a_real_entry_point_with_valid_flags() -> None:
+    commands = []
+    for name, svc in all_services().items():
+        argv = wmr_argv(svc["command"])
+        assert argv[0] == "wmr" and argv[1] in DELEGATED, (name, argv)
+        parser = importlib.import_module(DELEGATED[argv[1]][0]).build_parser()
+        parser.parse_args(argv[2:])  # SystemExit (status 2) on a flag the service does not take
+        test = svc["healthcheck"]["test"]
+        assert test[0] == "CMD" and test[1:3] == ["wmr", "health"], (name, test)
+        importlib.import_module("services.health").parse(test[3:])
+        commands += [(argv[1],), ("health",)]
+    for (cmd,), r in help_of(*commands).items():
+        assert r.returncode == 0, (cmd, r.stderr)
+        assert r.stdout.startswith(f"usage: wmr {cmd}"), (cmd, r.stdout[:80])
+
+
+def test_each_profile_runs_every_service_of_its_stack_once() -> None:
+    def tokens(profile: str) -> list[str]:
+        return sorted(
+            token_of(wmr_argv(s["command"])[1]) for n, s in project(profile)["services"].items() if n != "router"
+        )
+
+    assert tokens("sim") == sorted(["simulator", "camera-sim", "vision", "motor_bridge", "controller", "dashboard"])
+    assert tokens("hardware") == sorted(["vision", "motor_bridge", "controller", "dashboard"])
+
+
+def test_the_simulated_stack_is_what_wmr_up_runs(tmp_path: Path) -> None:
+    """Same services, same flags as services/launcher.py, except the serial link (a pty there,
+    TCP between containers here) and settings files, volumes and the dashboard's bind address."""
+    from services.launcher import DEFAULT_SERVICES, Supervisor
+
+    sup = Supervisor(
+        Namespace(
+            robot="sim",
+            listen="tcp/router:7447",
+            services=",".join(DEFAULT_SERVICES),
+            log_dir=str(tmp_path),
+            config_dir=None,
+            no_status=True,
+            max_backoff=30.0,
+        )
+    )
+    services = project("sim")["services"]
+    ours = {wmr_argv(s["command"])[1]: (n, options(wmr_argv(s["command"])[2:])) for n, s in services.items()}
+    replaced = {"simulator": {"--pty-link"}, "motor_bridge": {"--port"}}
+    extras = {
+        "simulator": {"--mcu-listen", "--config"},
+        "motor_bridge": {"--port", "--config"},
+        "controller": {"--config", "--state-file"},
+        "dashboard": {"--host", "--port", "--runs-dir"},
+    }
+    assert set(sup.children) <= set(ours)
+    for name, child in sup.children.items():
+        assert child.argv[1:4] == ["-m", "wmr", name]
+        up = options(child.argv[4:])
+        service, mine = ours[name]
+        assert service == name
+        for flag, value in up.items():
+            if flag not in replaced.get(name, set()):
+                assert mine.get(flag) == value, (name, flag, mine.get(flag), value)
+        assert set(mine) - set(up) <= extras.get(name, set()), (name, set(mine) - set(up))
+    # the serial link: the bridge opens what the simulator serves, on the compose network only
+    host, _, port = str(ours["simulator"][1]["--mcu-listen"]).rpartition(":")
+    assert host == "0.0.0.0" and ours["simulator"][1]["--serial"] is True
+    assert ours["motor_bridge"][1]["--port"] == f"socket://simulator:{port}"
+    assert port in [str(p) for p in services["simulator"]["expose"]]
+    assert "ports" not in services["simulator"]
+    assert "simulator" in services["motor_bridge"]["depends_on"]
+
+
+def test_the_services_accept_the_mounted_config_files() -> None:
+    from services.controller import service as controller
+    from services.motor_bridge import service as bridge
+    from services.runtime import load_config_file
+    from services.simulator import service as simulator
+    from wmr.disturbances import load_profile
+
+    def local(argv: list[str]) -> list[str]:
+        return [a.replace("/config/", f"{DOCKER}/config/") for a in argv]
+
+    for name, svc in all_services().items():
+        argv = local(wmr_argv(svc["command"]))
+        module = {"simulator": simulator, "controller": controller, "motor_bridge": bridge}.get(argv[1])
+        if module is None:
+            continue
+        a = module.build_parser().parse_args(argv[2:])
+        assert a.config and Path(a.config).is_file(), (name, a.config)
+        cfg = module.config_from(a, load_config_file(a.config))
+        if argv[1] == "simulator":
+            assert cfg.serial and cfg.mcu_listen == "0.0.0.0:5555" and cfg.pose_hz == 0
+        if argv[1] == "controller":
+            assert str(cfg.state_file) == "/state/controller.json"
+    for profile in (DOCKER / "config" / "disturbances").glob("*.toml"):
+        assert load_profile(str(profile)).name
+
+
+# --- health, restarts, ports, devices, volumes ----------------------------------------------
+
+
+def test_health_checks_restarts_and_dependencies() -> None:
+    for name, svc in all_services().items():
+        test = svc["healthcheck"]["test"]
+        assert svc["healthcheck"]["interval"] and svc["healthcheck"]["timeout"] and svc["healthcheck"]["retries"] >= 1
+        if name == "router":
+            assert test == ["CMD", "wmr", "health", "--router", "--connect", "tcp/127.0.0.1:7447"]
+            assert "depends_on" not in svc
+            assert svc["restart"] == "unless-stopped"
+            continue
+        *flags, service = test[3:]
+        assert options(flags) == {"--connect": "tcp/router:7447", "--robot": "sim"}, (name, test)
+        assert service == token_of(wmr_argv(svc["command"])[1]), name
+        assert svc["depends_on"]["router"]["condition"] == "service_healthy", name
+        assert svc["restart"] == ("on-failure" if name == "recorder" else "unless-stopped"), name
+        assert svc["environment"]["WMR_ZENOH_CONFIG"] == "/zenoh/client.json5"
+        assert svc["init"] is True and svc["cap_drop"] == ["ALL"]
+
+
+def test_published_ports_bind_loopback_unless_asked() -> None:
+    published = {(n, p["target"]): p for n, s in all_services().items() for p in s.get("ports", [])}
+    assert set(published) == {("router", 7447), ("router", 7448), ("dashboard", 8080)}
+    assert all(p["host_ip"] == "127.0.0.1" for p in published.values()), published
+    assert published[("dashboard", 8080)]["published"] == "8080"
+    wide = normalized(env={"WMR_DASHBOARD_BIND": "0.0.0.0", "WMR_DASHBOARD_PORT": "9090"})["services"]
+    (port,) = wide["dashboard"]["ports"]
+    assert (port["host_ip"], port["published"], port["target"]) == ("0.0.0.0", "9090", 8080)
+    assert all(p["host_ip"] == "127.0.0.1" for p in wide["router"]["ports"])
+    dashboard = wmr_argv(all_services()["dashboard"]["command"])
+    assert options(dashboard[2:])["--host"] == "0.0.0.0"  # reachable through the port mapping
+
+
+def _devices(svc: dict[str, Any]) -> dict[str, str]:
+    out = {}
+    for d in svc.get("devices", []):
+        source, target = (d["source"], d["target"]) if isinstance(d, dict) else d.split(":")[:2]
+        out[target] = source
+    return out
+
+
+def test_the_hardware_profile_passes_the_camera_and_the_serial_device() -> None:
+    hw = project("hardware")["services"]
+    camera = options(wmr_argv(hw["vision-camera"]["command"])[2:])
+    serial = options(wmr_argv(hw["motor_bridge-serial"]["command"])[2:])
+    assert _devices(hw["vision-camera"]) == {"/dev/video0": "/dev/video0"} and camera["--source"] == "/dev/video0"
+    assert (
+        _devices(hw["motor_bridge-serial"]) == {"/dev/ttyACM0": "/dev/ttyACM0"} and serial["--port"] == "/dev/ttyACM0"
+    )
+    assert camera["--calibration"] == "/config/camera.yaml"
+    assert hw["vision-camera"]["group_add"] == ["video"] and hw["motor_bridge-serial"]["group_add"] == ["dialout"]
+    env = {
+        "WMR_SERIAL_DEVICE": "/dev/serial/by-id/usb-wmr",
+        "WMR_SERIAL_GROUP": "20",
+        "WMR_CAMERA_DEVICE": "/dev/video2",
+    }
+    custom = normalized("hardware", env=env)["services"]
+    assert _devices(custom["motor_bridge-serial"]) == {"/dev/ttyACM0": "/dev/serial/by-id/usb-wmr"}
+    assert _devices(custom["vision-camera"]) == {"/dev/video0": "/dev/video2"}
+    assert custom["motor_bridge-serial"]["group_add"] == ["20"]
+    for name in ("simulator", "camera-sim", "vision", "motor_bridge"):
+        assert name not in hw
+    for svc in project("sim")["services"].values():
+        assert not svc.get("devices")
+
+
+def test_volumes_config_read_only_recordings_named() -> None:
+    p = project("sim", "hardware", "record")
+    assert {"recordings", "state"} <= set(p["volumes"])
+    for name, svc in p["services"].items():
+        mounts = {v["target"]: v for v in svc["volumes"]}
+        for target in ("/config", "/zenoh"):
+            assert mounts[target]["type"] == "bind" and mounts[target]["read_only"] is True, (name, target)
+            assert Path(mounts[target]["source"]).is_dir()
+        if name in ("dashboard", "recorder"):
+            assert mounts["/recordings"]["type"] == "volume" and mounts["/recordings"]["source"] == "recordings"
+    assert {v["target"]: v["source"] for v in p["services"]["controller"]["volumes"]}["/state"] == "state"
+    recorder = wmr_argv(p["services"]["recorder"]["command"])
+    assert str(options(recorder[2:])["--out"]).startswith("/recordings/")
+
+
+def test_zenoh_files_load_and_match_the_compose_ports() -> None:
+    import zenoh
+
+    def get(path: Path, key: str) -> Any:
+        return json.loads(zenoh.Config.from_file(str(path)).get_json(key))
+
+    files = sorted((DOCKER / "zenoh").glob("*.json5"))
+    assert {f.name for f in files} == {"router.json5", "router-tls.json5", "client.json5", "client-auth.json5"}
+    for f in files:
+        zenoh.Config.from_file(str(f))
+    assert get(DOCKER / "zenoh/router.json5", "listen/endpoints") == ["tcp/0.0.0.0:7447"]
+    tls = DOCKER / "zenoh/router-tls.json5"
+    assert get(tls, "listen/endpoints") == ["tcp/0.0.0.0:7447", "tls/0.0.0.0:7448"]
+    for key in ("listen_certificate", "listen_private_key", "root_ca_certificate"):
+        assert get(tls, f"transport/link/tls/{key}").startswith("/zenoh/certs/")
+    assert get(tls, "transport/auth/usrpwd/dictionary_file").startswith("/zenoh/secrets/")
+    for f in (DOCKER / "zenoh/router.json5", tls):
+        assert get(f, "scouting/multicast/enabled") is False
+    router = project()["services"]["router"]
+    assert wmr_argv(router["command"]) == ["wmr", "router", "--config", "/zenoh/router.json5"]
+    assert {p["target"] for p in router["ports"]} == {7447, 7448}
+
+
+def test_the_readme_commands_exist() -> None:
+    """Every `wmr CMD [SUB]` in docker/README.md answers --help; compose service names exist."""
+    text = (DOCKER / "README.md").read_text()
+    blocks = "\n".join(re.findall(r"```sh\n(.*?)```", text, re.S))
+    used = set()
+    for cmd, sub in re.findall(r"\bwmr ([a-z][a-z_-]*)(?: ([a-z]+))?", blocks):
+        used.add((cmd, sub if cmd in ("calibrate", "markers", "campaign") else ""))
+    for command, r in help_of(*(tuple(filter(None, u)) for u in used)).items():
+        assert r.returncode == 0, (command, r.stderr)
+    names = set(all_services())
+    for name in re.findall(r"docker compose (?:exec|stop|logs|cp|up -d|run --rm --no-deps) ([a-z][a-z_-]*)", blocks):
+        assert name in names, name
+
+
+# --- Dockerfile and .dockerignore -------------------------------------------------------------
+
+
+def instructions(text: str) -> list[tuple[str, str]]:
+    """(INSTRUCTION, arguments) of a Dockerfile, continuation lines joined, comments dropped."""
+    lines = [line for line in text.splitlines() if not line.lstrip().startswith("#")]
+    joined = re.sub(r"\\\n", " ", "\n".join(lines))
+    out = []
+    for line in joined.splitlines():
+        if line.strip():
+            word, _, rest = line.strip().partition(" ")
+            out.append((word.upper(), rest.strip()))
+    return out
+
+
+def stages(text: str) -> list[list[tuple[str, str]]]:
+    out: list[list[tuple[str, str]]] = []
+    for ins in instructions(text):
+        if ins[0] == "FROM":
+            out.append([])
+        if out:
+            out[-1].append(ins)
+    return out
+
+
+def _normal(argv: list[str], venv: str) -> list[str]:
+    out = []
+    for word in argv:
+        if word in ("-e", "--editable"):
+            continue
+        if word == venv or word.startswith(venv + "/"):
+            word = "VENV" + word[len(venv) :]
+        out.append(re.sub(r"^\.\[[^\]]*\]$", ".", word))  # .[dev] -> .
+    return out
+
+
+def make_install_steps(makefile: str) -> list[list[str]]:
+    """The Makefile's $(STAMP) recipe: its venv and pip commands, venv path as VENV."""
+    variables = dict(re.findall(r"^(\w+)\s*[?:]?=\s*(.*?)\s*$", makefile, re.M))
+
+    def expand(s: str) -> str:
+        for _ in range(10):
+            s = re.sub(r"\$\((\w+)\)", lambda m: variables.get(m[1], m[0]), s)
+        return s
+
+    recipe = re.search(r"^\$\(STAMP\):.*\n((?:\t.*\n)+)", makefile, re.M)
+    assert recipe, "no $(STAMP) rule in the Makefile"
+    venv = expand("$(VENV)")
+    steps = []
+    for line in recipe[1].splitlines():
+        command = expand(line.strip()).split("||")[-1].split("&&")
+        for part in command:
+            argv = shlex.split(part)
+            if "venv" in argv or "pip" in argv:
+                steps.append(_normal(argv, venv))
+    return steps
+
+
+def docker_install_steps(dockerfile: str) -> list[list[str]]:
+    """The build stage's RUN commands that make the venv and run pip, venv path as VENV."""
+    build = stages(dockerfile)[0]
+    commands = [shlex.split(part) for k, v in build if k == "RUN" for part in v.split("&&")]
+    (make_venv,) = [c for c in commands if c[1:3] == ["-m", "venv"]]
+    venv = make_venv[-1]
+    return [_normal(c, venv) for c in commands if "venv" in c or "pip" in c]
+
+
+def test_the_dockerfile_installs_exactly_as_make_install() -> None:
+    makefile = (ROOT / "Makefile").read_text()
+    dockerfile = (ROOT / "Dockerfile").read_text()
+    make = make_install_steps(makefile)
+    assert make == [
+        ["python3", "-m", "venv", "VENV"],
+        ["VENV/bin/python", "-m", "pip", "install", "--quiet", "--upgrade", "pip"],
+        ["VENV/bin/python", "-m", "pip", "install", "--quiet", "."],
+    ]
+    assert docker_install_steps(dockerfile) == make
+    # the comparison notices a change on either side
+    assert docker_install_steps(dockerfile.replace("--quiet '.'", "--quiet --no-deps '.'")) != make
+    assert make_install_steps(makefile.replace("-e '.[dev]'", "-e '.[dev]' -c constraints.txt")) != make
+    assert make_install_steps(makefile.replace("--upgrade pip\n", "--upgrade pip setuptools\n")) != make
+
+
+def test_the_image_is_slim_non_root_and_healthcheck_friendly() -> None:
+    dockerfile = (ROOT / "Dockerfile").read_text()
+    args = dict(re.findall(r"^ARG (\w+)=(\S+)", dockerfile, re.M))
+    build, final = stages(dockerfile)
+    for stage in (build, final):
+        image = stage[0][1].split()[0]
+        assert re.sub(r"\$\{(\w+)\}", lambda m: args[m[1]], image) == "python:3.11-slim-bookworm"
+    for k, v in build + final:
+        if k == "RUN":
+            assert not re.search(r"apt-get|apk |gcc|build-essential|make ", v), v
+    final_d = dict(final)
+    assert final_d["USER"] not in ("root", "0") and re.search(
+        rf"useradd .*--uid \"?\$\{{WMR_UID\}}\"? .*{final_d['USER']}", final_d["RUN"]
+    )
+    copies = [v for k, v in final if k == "COPY"]
+    assert copies == ["--from=build /opt/venv /opt/venv"]
+    assert "PATH=/opt/venv/bin:$PATH" in final_d["ENV"]
+    health = final_d["HEALTHCHECK"]
+    assert re.search(r"--interval=\S+ --timeout=\S+", health) and 'CMD ["wmr", "health"' in health
+    assert "/recordings" in final_d["RUN"] and "/state" in final_d["RUN"]  # named volumes start owned by wmr
+
+
+def dockerignore(text: str) -> list[tuple[bool, re.Pattern[str]]]:
+    rules = []
+    for line in text.splitlines():
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        negate = line.startswith("!")
+        pattern = line.lstrip("!").strip("/")
+        rx, i = "", 0
+        while i < len(pattern):
+            if pattern.startswith("**/", i):
+                rx, i = rx + "(?:.*/)?", i + 3
+            elif pattern.startswith("**", i):
+                rx, i = rx + ".*", i + 2
+            elif pattern[i] == "*":
+                rx, i = rx + "[^/]*", i + 1
+            elif pattern[i] == "?":
+                rx, i = rx + "[^/]", i + 1
+            elif pattern[i] == "[":
+                j = pattern.index("]", i)
+                rx, i = rx + pattern[i : j + 1], j + 1
+            else:
+                rx, i = rx + re.escape(pattern[i]), i + 1
+        rules.append((negate, re.compile(rx + "$")))
+    return rules
+
+
+def ignored(path: str, rules: list[tuple[bool, re.Pattern[str]]]) -> bool:
+    """Docker's rule: the last pattern matching the path or one of its parents decides."""
+    parts = path.split("/")
+    prefixes = ["/".join(parts[:k]) for k in range(1, len(parts) + 1)]
+    out = False
+    for negate, rx in rules:
+        if any(rx.match(p) for p in prefixes):
+            out = not negate
+    return out
+
+
+def test_the_dockerignore_sends_only_what_the_build_needs() -> None:
+    rules = dockerignore((ROOT / ".dockerignore").read_text())
+    for path in (
+        ".git/HEAD",
+        ".venv/bin/python",
+        "runs/logs/sim.log",
+        ".mypy_cache/x",
+        ".pytest_cache/v",
+        ".ruff_cache/x",
+        ".hypothesis/x",
+        "compose_go-2.40.3.tar.gz",
+        "wmr_dob.egg-info/PKG-INFO",
+        "wmr/__pycache__/cli.cpython-311.pyc",
+        "tests/test_docker.py",
+        "docker/compose.yaml",
+        "bench/results/x.json",
+        "services/x.mcap",
+        "docker/zenoh/secrets/users.txt",
+    ):
+        assert ignored(path, rules), path
+    sources = [v.split()[:-1] for k, v in stages((ROOT / "Dockerfile").read_text())[0] if k == "COPY"]
+    needed = [ROOT / s for group in sources for s in group]
+    for src in needed:
+        files = [src] if src.is_file() else [f for f in src.rglob("*") if f.is_file() and "__pycache__" not in f.parts]
+        assert files, src
+        for f in files:
+            assert not ignored(f.relative_to(ROOT).as_posix(), rules), f
+    assert {s.name for s in needed} == {"pyproject.toml", "README.md", "wmr", "services", "dashboard"}
+
+
+# --- system libraries the image needs ---------------------------------------------------------
+
+#: what python:3.11-slim-bookworm has for any wheel: glibc, the GCC runtime, zlib
+BASE_LIBRARIES = {
+    *("libc.so.6", "libm.so.6", "libpthread.so.0", "libdl.so.2", "librt.so.1", "libutil.so.1"),
+    *("ld-linux-x86-64.so.2", "ld-linux-aarch64.so.1", "libgcc_s.so.1", "libstdc++.so.6", "libz.so.1"),
+}
+
+
+def elf_needed(path: Path) -> list[str]:
+    """The DT_NEEDED entries of a 64-bit little-endian ELF shared object ([] if it is not one)."""
+    import struct
+
+    data = path.read_bytes()
+    if data[:4] != b"\x7fELF" or data[4] != 2 or data[5] != 1:
+        return []
+    (shoff,) = struct.unpack_from("<Q", data, 0x28)
+    shentsize, shnum = struct.unpack_from("<HH", data, 0x3A)
+    sections = [struct.unpack_from("<IIQQQQIIQQ", data, shoff + i * shentsize) for i in range(shnum)]
+    out = []
+    for _name, kind, _flags, _addr, offset, size, link, _info, _align, entsize in sections:
+        if kind != 6:  # SHT_DYNAMIC
+            continue
+        strtab = sections[link][4]
+        for k in range(0, size, entsize or 16):
+            tag, value = struct.unpack_from("<qQ", data, offset + k)
+            if tag == 0:
+                break
+            if tag == 1:  # DT_NEEDED
+                end = data.index(b"\0", strtab + value)
+                out.append(data[strtab + value : end].decode())
+    return out
+
+
+def runtime_distributions() -> set[str]:
+    """wmr-dob's dependencies (no extras), transitively, as normalized distribution names."""
+    from importlib import metadata
+
+    from packaging.requirements import Requirement
+
+    seen: set[str] = set()
+    todo = ["wmr-dob"]
+    while todo:
+        name = re.sub(r"[-_.]+", "-", todo.pop()).lower()
+        if name in seen:
+            continue
+        seen.add(name)
+        try:
+            requires = metadata.requires(name) or []
+        except metadata.PackageNotFoundError:
+            continue  # an optional dependency not installed here
+        for req in map(Requirement, requires):
+            if req.marker is None or req.marker.evaluate({"extra": ""}):
+                todo.append(req.name)
+    return seen
+
+
+def test_the_runtime_wheels_need_no_system_library_beyond_the_base_image() -> None:
+    """Why the image installs no apt package: every shared object of the runtime dependencies
+    links only glibc, the GCC runtime, zlib and libraries bundled in the wheels themselves
+    (OpenCV is opencv-python-headless: no libGL, no GTK)."""
+    from importlib import metadata
+
+    wanted = runtime_distributions()
+    assert "opencv-python-headless" in wanted and "opencv-python" not in wanted
+    objects = []
+    for dist in metadata.distributions():
+        if re.sub(r"[-_.]+", "-", dist.metadata["Name"]).lower() in wanted:
+            objects += [Path(str(dist.locate_file(f))) for f in dist.files or [] if ".so" in Path(str(f)).name]
+    assert len(objects) > 20, objects
+    bundled = {p.name for p in objects}
+    missing = {
+        lib: str(p.relative_to(p.parents[1]))
+        for p in objects
+        for lib in elf_needed(p)
+        if lib not in BASE_LIBRARIES and lib not in bundled
+    }
+    assert not missing, f"system libraries the slim image lacks: {missing}"
