@@ -24,7 +24,8 @@ paper: $(STAMP)
 
 test: $(STAMP)
 	$(MAKE) -C firmware test
-	$(BIN)/python -m pytest -n 2 --dist loadgroup
+	$(BIN)/python -m pytest -n 2 -m "not realtime"
+	$(BIN)/python -m pytest -m realtime
 
 bench: $(STAMP)
 	$(BIN)/python bench/bench_core.py

@@ -35,8 +35,8 @@ from wmr.messages import (
 )
 
 ROBOT = "mb"
-# Timing-sensitive and process-heavy: run on the same xdist worker as the other such tests.
-pytestmark = pytest.mark.xdist_group("processes")
+# Wall-clock sensitive: `make test` runs these alone, after the parallel part.
+pytestmark = pytest.mark.realtime
 PY = sys.executable
 
 

@@ -438,7 +438,7 @@ def processes() -> Iterator[list[subprocess.Popen[bytes]]]:
             stop_process(p)
 
 
-@pytest.mark.xdist_group("processes")
+@pytest.mark.realtime
 def test_the_bridge_drives_the_simulators_mcu_over_tcp(
     zenoh_router: str, zenoh_client: zenoh.Session, processes: list[subprocess.Popen[bytes]], tmp_path: Path
 ) -> None:

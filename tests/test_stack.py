@@ -25,8 +25,8 @@ from wmr import keys
 from wmr.messages import ControllerStatus, StartRequest, WheelCommand, WheelState, decode
 
 ROBOT = "stack"
-# Process-heavy tests share one xdist worker (Makefile: --dist loadgroup) so they never overlap.
-pytestmark = pytest.mark.xdist_group("processes")
+# Wall-clock sensitive: `make test` runs these alone, after the parallel part.
+pytestmark = pytest.mark.realtime
 
 
 def spawn(*args: str, log: Path) -> subprocess.Popen[bytes]:

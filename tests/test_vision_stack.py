@@ -14,7 +14,7 @@ import pytest
 
 from services.vision.abtest import run_ab
 
-pytestmark = pytest.mark.xdist_group("processes")  # one worker for process-heavy tests
+pytestmark = pytest.mark.realtime  # wall-clock sensitive: `make test` runs these alone
 
 
 def test_closed_loop_through_the_camera_tracks(tmp_path: Path) -> None:
