@@ -50,6 +50,8 @@ from wmr.types import Pose as CorePose
 if TYPE_CHECKING:
     from wmr.campaign import PlannedRun
 
+LIVE_END_MARGIN_S = 1.0  #: s the controller's own end of a run comes after the script's stop
+
 WATCHED: dict[str, type[Message]] = {
     "pose": Pose,
     "wheels/cmd": WheelCommand,
@@ -223,6 +225,9 @@ def live_run(
                 trajectory_params=dict(cfg.trajectory_params),
                 controller=cfg.controller,
                 controller_params=dict(cfg.controller_params),
+                # The controller ends the run by itself shortly after we would: a crashed or
+                # killed script does not leave the robot driving.
+                duration_s=cfg.duration + LIVE_END_MARGIN_S,
             ),
         )
         t0 = float(detail.get("t0", time.time()))
@@ -249,7 +254,7 @@ def live_run(
         config = {**rs.to_dict(), "live": {"robot": robot, "connect": connect, "simulated": simulated, "t0": t0}}
         rate = metrics["pose_rate_hz"]
         if abs(rate - cfg.control_hz) > 0.1 * cfg.control_hz:
-            print(f"note: poses came at {rate:.1f} Hz, not --control-hz {cfg.control_hz:g}", file=sys.stderr)
+            print(f"note: poses came at {rate:.1f} Hz, not the configured {cfg.control_hz:g} Hz", file=sys.stderr)
         write_run_files(tmp, config, run, metrics, cfg.settle_s, default_title(cfg, live=True) if report else None)
     return metrics
 

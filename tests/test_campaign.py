@@ -23,6 +23,7 @@ from conftest import (
 )
 
 from wmr.campaign import load_campaign, run_campaign
+from wmr.errors import ConfigError
 from wmr.metrics import SUMMARY_FIELDS
 from wmr.sim import resolve
 
@@ -179,6 +180,17 @@ BAD_CAMPAIGNS = [
     ("loops-text", '[matrix]\ncontroller = ["dob"]\nsettle_loops = "one"\n', ["c.toml", "settle_loops", "one"]),
     ("matrix-list-of-numbers", "matrix = [1, 2]\n", ["c.toml", "matrix", "list of tables"]),
     ("bad-block-name", '[[matrix]]\nname = 3\ncontroller = ["dob"]\n', ["c.toml", "matrix[0].name"]),
+    # values of the wrong type: named, before anything is written
+    ("quoted-number", '[defaults]\nduration = "3"\n[matrix]\ncontroller = ["dob"]\n', ["c.toml", "duration", "'3'"]),
+    ("quoted-load", '[defaults]\nduration = 1.0\n[matrix]\nload_kg = ["5"]\n', ["c.toml", "load_kg", "'5'"]),
+    ("bool-load", "[defaults]\nduration = 1.0\n[matrix]\nload_kg = [true]\n", ["c.toml", "load_kg", "true"]),
+    ("number-disturbance", "[defaults]\nduration = 1.0\n[matrix]\ndisturbance = [1]\n", ["c.toml", "disturbance"]),
+    ("offset-number", "[defaults]\nduration = 1.0\ninitial_offset = 5\n[[runs]]\n", ["c.toml", "initial_offset"]),
+    ("offset-text", '[defaults]\nduration = 1.0\ninitial_offset = ["a", "b", "c"]\n[[runs]]\n', ["initial_offset[0]"]),
+    ("params-number", "[defaults]\nduration = 1.0\ncontroller_params = 5\n[[runs]]\n", ["c.toml", "controller_params"]),
+    ("params-text", '[defaults]\nduration = 1.0\ntrajectory_params = "big"\n[[runs]]\n', ["trajectory_params"]),
+    ("huge-duration", "[defaults]\nduration = 1e9\n[[runs]]\n", ["c.toml", "duration", "shorter runs"]),
+    ("tiny-rate", "[defaults]\nduration = 1.0\ncontrol_hz = 1e-9\n[[runs]]\n", ["c.toml", "control_hz"]),
 ]
 
 
@@ -473,3 +485,71 @@ def test_gains_set_by_the_campaign_tell_a_controller_apart(tmp_path: Path) -> No
     assert [row[col] for row in table[1:]] == ["dob", "dob L1=20 L2=20"]
     cells = read_json(tmp_path / "out" / "summary.json")["cells"]
     assert [c["controller_params"] for c in cells] == [{}, {"L1": 20.0, "L2": 20.0}]
+
+
+def test_force_never_deletes_what_a_campaign_did_not_write(tmp_path: Path, wmr: WmrRunner) -> None:
+    (tmp_path / "small.toml").write_text(SMALL)
+    (tmp_path / "mydata" / "circle_dob").mkdir(parents=True)
+    (tmp_path / "mydata" / "circle_dob" / "thesis.tex").write_text("precious")
+    proc = wmr("campaign", "run", "small.toml", "--out", "mydata", "--force", "-q")
+    assert_config_error(proc, "mydata", "campaign.json", "never deletes")
+    assert (tmp_path / "mydata" / "circle_dob" / "thesis.tex").read_text() == "precious"
+
+
+def test_out_below_a_file_is_refused(tmp_path: Path, wmr: WmrRunner) -> None:
+    (tmp_path / "small.toml").write_text(SMALL)
+    (tmp_path / "afile").write_text("x")
+    assert_config_error(wmr("campaign", "run", "small.toml", "--out", "afile/sub", "-q"), "afile", "not a folder")
+
+
+def test_files_named_in_a_campaign_are_found_next_to_it(tmp_path: Path, wmr: WmrRunner) -> None:
+    sub = tmp_path / "sub"
+    sub.mkdir()
+    (sub / "wet.toml").write_text((REPO / "examples" / "disturbance.toml").read_text())
+    (sub / "c.toml").write_text('[defaults]\nduration = 1.0\nsettle_s = 0.5\n[matrix]\ndisturbance = ["wet.toml"]\n')
+    proc = wmr("campaign", "run", "sub/c.toml", "--out", "out", "--no-report", "-q")  # run from the parent
+    assert proc.returncode == 0, proc.stderr
+    assert [r["name"] for r in read_json(tmp_path / "out" / "summary.json")["runs"]] == ["wet"]
+
+
+def test_a_live_campaign_must_not_vary_what_a_live_run_cannot_apply(tmp_path: Path) -> None:
+    from wmr.campaign import check_campaign_dir
+
+    (tmp_path / "c.toml").write_text("[defaults]\nduration = 2.0\n[matrix]\ncontrol_hz = [100.0, 20.0]\n")
+    campaign = load_campaign(tmp_path / "c.toml")
+    check_campaign_dir(tmp_path / "out", campaign, "offline", False)  # fine offline
+    with pytest.raises(ConfigError, match=r"control_hz varies across runs \(20, 100\).*offline"):
+        check_campaign_dir(tmp_path / "out", campaign, "live", False)
+
+
+def test_leftovers_changes_and_strays_are_handled_and_said(tmp_path: Path) -> None:
+    path = tmp_path / "c.toml"
+    path.write_text(THREE.format(duration=2.0))
+    out = tmp_path / "out"
+    run_campaign(load_campaign(path), out, progress=False, report=False, log=lambda _: None)
+    # What a kill -9 of a live campaign leaves: a half-recorded run; plus a stray folder and
+    # a half-written summary.
+    crashed = out / ".kanayama.partial-999999"
+    crashed.mkdir()
+    (crashed / "run.mcap").write_bytes(b"recorded")
+    (out / "notes").mkdir()
+    (out / ".summary.json.tmp-999999").write_text("{")
+    path.write_text(THREE.format(duration=2.0).replace('"kanayama"]', '"kanayama"]\nload_kg = [1.0]'))
+    logged: list[str] = []
+    run_campaign(load_campaign(path), out, progress=False, report=False, log=logged.append)
+    text = "\n".join(logged)
+    assert "kanayama: a run cut short by a crash is kept as kanayama.previous-1/" in text
+    assert (out / "kanayama.previous-1" / "run.mcap").read_bytes() == b"recorded"
+    assert "3 earlier runs were planned differently" in text
+    assert "1 folders in" in text and "notes" in text
+    assert not list(out.glob(".*.tmp-*")) and leftovers(out) == []
+
+
+def test_a_report_skipped_earlier_is_made_when_asked_for(tmp_path: Path) -> None:
+    path = tmp_path / "c.toml"
+    path.write_text(THREE.format(duration=2.0))
+    out = tmp_path / "out"
+    run_campaign(load_campaign(path), out, progress=False, report=False, log=lambda _: None)
+    assert not list(out.glob("*/report.png"))
+    run_campaign(load_campaign(path), out, progress=False, report=True, log=lambda _: None)
+    assert len(list(out.glob("*/report.png"))) == 3

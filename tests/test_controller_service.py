@@ -365,6 +365,29 @@ async def test_marker_lost_gives_zero_at_once(
     assert later and later[0].reason == "ramp" and later[-1].reason == "track"
 
 
+async def test_a_run_with_a_duration_ends_by_itself(
+    zenoh_router: str, zenoh_client: zenoh.Session, cfg: ControllerConfig
+) -> None:
+    """A script that dies mid-run (kill -9) must not leave the robot driving: duration_s."""
+    bot = Bot(zenoh_client, *at_circle_start())
+    async with service(zenoh_router, zenoh_client, cfg):
+        bot.start()
+        refused = await ask(zenoh_client, "controller/start", StartRequest(duration_s=-1.0))
+        assert not refused.ok and "duration_s" in refused.error
+        reply = await ask(zenoh_client, "controller/start", StartRequest(trajectory_params=CIRCLE, duration_s=1.5))
+        assert reply.ok and reply.detail["duration_s"] == 1.5
+        t0 = float(reply.detail["t0"])
+        await asyncio.sleep(2.5)  # nobody sends controller/stop
+        await bot.stop()
+    assert json.loads(cfg.state_file.read_text())["state"] == "idle"  # type: ignore[union-attr]
+    tracked = tracking(bot.cmds_after(t0))
+    assert tracked and all(c.pose_stamp - t0 < 1.5 for c in tracked)  # no step past the end
+    after = [c for _, c in bot.cmds if c.stamp > t0 + 1.5 + 0.2]
+    assert after and all(c.right == 0.0 and c.left == 0.0 and c.reason == "stopped" for c in after)
+    finished = [s for s in bot.status if s.reason.startswith("run finished")]
+    assert finished and finished[0].state == "idle" and "1.5 s" in finished[0].reason
+
+
 async def test_estop_refuses_start_until_clear(
     zenoh_router: str, zenoh_client: zenoh.Session, cfg: ControllerConfig
 ) -> None:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import time
 from pathlib import Path
 from typing import Any
 
@@ -87,18 +86,30 @@ def test_no_observer_and_short_runs(tmp_path: Path) -> None:
     read_png(tmp_path / "one.png")
 
 
-def test_long_run_is_fast(run: RunResult, tmp_path: Path) -> None:
+def test_long_run_draws_decimated_lines(run: RunResult, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A long run (here 12 000 rows, chattering) is drawn with at most MAX_POINTS per line,
+    which is what keeps the report fast; the speed itself is measured by bench/bench_core.py."""
+    from matplotlib.axes import Axes
+
+    from wmr.report import MAX_POINTS
+
     reps = int(np.ceil(12_000 / run.data.shape[0]))
     data = np.concatenate([run.data] * reps)[:12_000].copy()
     data[:, 0] = np.arange(data.shape[0]) * 0.01
     rng = np.random.default_rng(0)
     data[:, COLUMNS.index("omega_r_cmd")] += rng.normal(0.0, 0.5, data.shape[0])  # chatter
     long = dataclasses.replace(run, data=data)
-    m = metrics_of(long)
-    write_report(long, m, tmp_path / "warm.png", "warm-up", SETTLE)
-    t0 = time.perf_counter()
-    write_report(long, m, tmp_path / "long.png", "12000 rows", SETTLE)
-    assert time.perf_counter() - t0 < 1.0
+    drawn: list[int] = []
+    plot = Axes.plot
+
+    def counting_plot(self: Axes, *args: Any, **kw: Any) -> Any:
+        lines = plot(self, *args, **kw)
+        drawn.extend(len(line.get_xdata()) for line in lines)
+        return lines
+
+    monkeypatch.setattr(Axes, "plot", counting_plot)
+    write_report(long, metrics_of(long), tmp_path / "long.png", "12000 rows", SETTLE)
+    assert drawn and max(drawn) <= MAX_POINTS + 2
     read_png(tmp_path / "long.png")
 
 

@@ -103,7 +103,10 @@ def _label(key: str, value: Any) -> str:
     if isinstance(value, float):
         return f"{key}{value:g}"
     text = str(value)
-    return re.sub(r"[^A-Za-z0-9.+-]+", "-", Path(text).stem if "/" in text else text)
+    if "/" in text or text.endswith((".toml", ".json", ".csv")):
+        text = Path(text).stem  # a file: its name is label enough
+    # Safe in a shell and never hidden: no leading dash or dot.
+    return re.sub(r"[^A-Za-z0-9.+-]+", "-", text).strip("-").lstrip(".")
 
 
 def _whole(source: str, where: str, key: str, value: Any) -> float:
@@ -112,14 +115,28 @@ def _whole(source: str, where: str, key: str, value: Any) -> float:
     return float(value)
 
 
+def _rebase(values: Mapping[str, Any], base: Path) -> dict[str, Any]:
+    """File names in a campaign (disturbance profiles, waypoint CSVs) relative to the campaign file."""
+
+    def near(v: Any) -> Any:
+        relative = isinstance(v, str) and v.endswith((".toml", ".json", ".csv")) and not Path(v).is_absolute()
+        return str(base / v) if relative and (base / v).exists() else v
+
+    out = dict(values)
+    if "disturbance" in out:
+        out["disturbance"] = near(out["disturbance"])
+    if isinstance(out.get("trajectory_params"), dict) and "file" in out["trajectory_params"]:
+        out["trajectory_params"] = {**out["trajectory_params"], "file": near(out["trajectory_params"]["file"])}
+    return out
+
+
 def _config(source: str, where: str, values: Mapping[str, Any]) -> ExperimentConfig:
+    values = _rebase(values, Path(source).parent)
     unknown = set(values) - _FIELDS - _LOOP_KEYS
     if unknown:
         allowed = sorted(_FIELDS | _LOOP_KEYS)
         raise ConfigError(f"{source}: {where}: unknown keys {sorted(unknown)}; allowed: {allowed}")
     kw = {k: v for k, v in values.items() if k not in _LOOP_KEYS}
-    if "initial_offset" in kw:
-        kw["initial_offset"] = tuple(kw["initial_offset"])
     try:
         cfg = ExperimentConfig(**kw)
         loops = {k: _whole(source, where, k, values[k]) for k in _LOOP_KEYS if k in values}
@@ -226,7 +243,9 @@ def load_campaign(path: str | Path) -> Campaign:
     names = [p.name for p in planned]
     dupes = sorted({n for n in names if names.count(n) > 1})
     if dupes:
-        raise ConfigError(f"{source}: runs share folder names {dupes}; give [[runs]] distinct names")
+        raise ConfigError(
+            f"{source}: runs share folder names {dupes}; give [[runs]] distinct names and [[matrix]] blocks a name ="
+        )
     for p in planned:
         try:
             resolve(p.config)
@@ -274,35 +293,54 @@ def _locked(out: Path) -> Iterator[None]:
         yield
 
 
+#: Settings a live run cannot apply (the camera sets the rate, the simulator its own noise).
+LIVE_FIXED = ("control_hz", "physics_hz", "pose_noise_m", "pose_noise_rad", "pose_latency_s")
+
+
 def check_campaign_dir(out: Path, campaign: Campaign, mode: str, force: bool) -> None:
-    """Refuse a folder that is not this kind of campaign's; clear what a killed run left."""
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"--out {out}: exists and is not a folder")
-    if not out.is_dir() or force:
+    """Raise ConfigError unless ``out`` can take this campaign: new, empty, or this mode's campaign.
+
+    A folder that holds anything else is refused even with ``force``: a campaign never
+    deletes what it did not write. Live campaigns must not vary what a live run cannot apply.
+    """
+    if mode == "live":
+        for key in LIVE_FIXED:
+            values = sorted({getattr(p.config, key) for p in campaign.runs})
+            if len(values) > 1:
+                raise ConfigError(
+                    f"{campaign.source}: {key} varies across runs ({', '.join(f'{v:g}' for v in values)}), but a live "
+                    "run goes at the camera's rate with the simulator's own settings; run this campaign offline"
+                )
+    for parent in [out, *out.parents]:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ConfigError(f"--out {out}: {parent} exists and is not a folder")
+            break
+    if not out.is_dir():
         return
     manifest = out / MANIFEST
     if not manifest.exists():
         if any(p.name != ".lock" for p in out.iterdir()):
             raise ConfigError(
-                f"--out {out}: folder exists, is not empty and holds no campaign ({MANIFEST}); "
-                "use another folder or --force"
+                f"--out {out}: folder exists, is not empty and holds no campaign ({MANIFEST}); use another "
+                "folder (a campaign never deletes what it did not write, even with --force)"
             )
         return
     try:
         previous = json.loads(manifest.read_text())
         previous_mode = previous["mode"]
     except (OSError, ValueError, KeyError, TypeError):
+        if force:
+            return
         raise ConfigError(f"--out {out}: {MANIFEST} is unreadable; use another folder or --force") from None
     if previous_mode != mode:
-        raise ConfigError(
-            f"--out {out}: holds a {previous_mode} campaign, this one is {mode}; use another folder or --force"
-        )
+        raise ConfigError(f"--out {out}: holds a {previous_mode} campaign, this one is {mode}; use another folder")
 
 
-def _set_aside(folder: Path) -> Path:
+def _set_aside(folder: Path, name: str | None = None) -> Path:
     """Rename a recorded run's folder to ``NAME.previous-N``: a recording is never overwritten."""
     for n in itertools.count(1):
-        target = folder.with_name(f"{folder.name}.previous-{n}")
+        target = folder.with_name(f"{name or folder.name}.previous-{n}")
         if not target.exists():
             folder.rename(target)
             return target
@@ -333,8 +371,8 @@ def run_campaign(
     out.mkdir(parents=True, exist_ok=True)
     with _locked(out):
         log(f"{len(campaign.runs)} {mode} runs from {campaign.source} -> {out}/")
-        for stale in out.glob(".*.partial-*"):  # left by a killed process (SIGKILL, power loss)
-            shutil.rmtree(stale, ignore_errors=True)
+        _clear_leftovers(out, log)
+        _note_changes(out, campaign, log)
         _write_atomic(
             out / MANIFEST,
             json.dumps(
@@ -349,14 +387,22 @@ def run_campaign(
             )
             + "\n",
         )
+        _warn_about_plan(campaign, mode, log)
         done: dict[str, dict[str, Any]] = {}
+        changed = 0
         if not force:
             for p in campaign.runs:
-                metrics = finished_metrics(p, out / p.name)
-                if metrics is not None:
+                folder = out / p.name
+                # An offline run without its report.png (an earlier --no-report) is cheap to redo.
+                metrics = finished_metrics(p, folder)
+                if metrics is not None and (not report or mode == "live" or (folder / "report.png").exists()):
                     done[p.name] = _row(p, metrics)
+                elif (folder / "config.json").exists():
+                    changed += 1
         if done:
             log(f"resuming: {len(done)} of {len(campaign.runs)} runs already finished in {out}/ (--force redoes them)")
+        if changed:
+            log(f"{changed} earlier runs were planned differently (or lack report.png); running them again")
         bar = _progress_bar(len(campaign.runs), progress)
         bar.update(len(done))
         interrupted = False
@@ -385,6 +431,50 @@ def run_campaign(
     return _in_order(campaign, done)
 
 
+def _clear_leftovers(out: Path, log: Callable[[str], None]) -> None:
+    """Clear what a killed process (SIGKILL, power loss) left; a half-recorded live run is kept."""
+    for stale in out.glob(".*.tmp-*"):
+        stale.unlink(missing_ok=True)
+    for stale in out.glob(".*.partial-*"):
+        if (stale / "run.mcap").exists():
+            name = stale.name[1:].split(".partial-")[0]
+            kept = _set_aside(stale, name)
+            log(f"{name}: a run cut short by a crash is kept as {kept.name}/ (its recording, no results)")
+        else:
+            shutil.rmtree(stale, ignore_errors=True)
+
+
+def _note_changes(out: Path, campaign: Campaign, log: Callable[[str], None]) -> None:
+    """Say when the folder held another campaign file's runs, or runs no longer planned."""
+    try:
+        previous = json.loads((out / MANIFEST).read_text())
+    except (OSError, ValueError):
+        return
+    if isinstance(previous, dict) and previous.get("campaign") not in (None, campaign.source):
+        log(f"note: {out}/ held the runs of {previous['campaign']}; it now holds {campaign.source}'s")
+    planned = {p.name for p in campaign.runs}
+    others = sorted(
+        d.name
+        for d in out.iterdir()
+        if d.is_dir() and not d.name.startswith(".") and ".previous-" not in d.name and d.name not in planned
+    )
+    if others:
+        shown = ", ".join(others[:5]) + (", ..." if len(others) > 5 else "")
+        log(f"note: {len(others)} folders in {out}/ are not in this campaign and not in its summary: {shown}")
+
+
+def _warn_about_plan(campaign: Campaign, mode: str, log: Callable[[str], None]) -> None:
+    empty = [p.name for p in campaign.runs if p.config.settle_s >= p.config.duration]
+    if empty:
+        log(
+            f"warning: {len(empty)} runs settle at or after their end (settle_s >= duration), so their "
+            f"steady-state figures are empty: {', '.join(empty[:3])}{', ...' if len(empty) > 3 else ''}"
+        )
+    noisy = any(p.config.pose_noise_m or p.config.pose_noise_rad for p in campaign.runs)
+    if campaign.repetitions > 1 and mode == "offline" and not noisy:
+        log("note: offline runs without pose noise are deterministic: every repetition gives the same figures")
+
+
 def _in_order(campaign: Campaign, done: Mapping[str, dict[str, Any]]) -> list[dict[str, Any]]:
     return [done[p.name] for p in campaign.runs if p.name in done]
 
@@ -392,6 +482,8 @@ def _in_order(campaign: Campaign, done: Mapping[str, dict[str, Any]]) -> list[di
 def _row(p: PlannedRun, metrics: Mapping[str, Any]) -> dict[str, Any]:
     row: dict[str, Any] = {"name": p.name, "cell": p.cell_name, **_config_summary(p.config)}
     row.update({k: v for k, v in metrics.items() if k != "per_loop"})
+    if isinstance(metrics.get("pose_rate_hz"), (int, float)):  # a live run goes at the camera's rate
+        row["control_hz"] = round(float(metrics["pose_rate_hz"]), 1)
     loops = metrics.get("per_loop") or []
     if len(loops) >= 2:
         row["loop_rms_error_m"] = [lp.get("rms_error_m") for lp in loops]
@@ -409,6 +501,7 @@ def _config_summary(cfg: ExperimentConfig) -> dict[str, Any]:
         "trajectory": cfg.trajectory,
         "controller": cfg.controller,
         "controller_params": dict(cfg.controller_params),
+        "trajectory_params": dict(cfg.trajectory_params),
         "disturbance": cfg.disturbance,
         "load_kg": cfg.load_kg,
         "control_hz": cfg.control_hz,
@@ -443,6 +536,7 @@ def cell_stats(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
             "cell": name,
             **{k: first[k] for k in ("trajectory", "controller", "disturbance", "load_kg", "control_hz", "duration")},
             "controller_params": first.get("controller_params", {}),
+            "trajectory_params": first.get("trajectory_params", {}),
             "n": len(members),
             "seeds": [m["seed"] for m in members],
             "n_finite": sum(bool(m.get("finite")) for m in members),
@@ -508,17 +602,24 @@ def write_summary(
 def summary_table(rows: Iterable[dict[str, Any]]) -> list[str]:
     """A Markdown table, one row per run; the best steady RMS error of each cell in bold."""
     rows = list(rows)
-    cell_keys = ("trajectory", "disturbance", "load_kg", "control_hz", "duration")
+
+    def cell_key(r: Mapping[str, Any]) -> tuple[Any, ...]:
+        params = json.dumps(r.get("trajectory_params", {}), sort_keys=True)
+        return (*(r[k] for k in ("trajectory", "disturbance", "load_kg", "control_hz", "duration")), params)
+
     best: dict[tuple[Any, ...], float] = {}
     for r in rows:
-        key = tuple(r[k] for k in cell_keys)
+        key = cell_key(r)
         v = r.get("steady_rms_error_m")
         if v is not None and r.get("finite") and (key not in best or v < best[key]):
             best[key] = v
-    head = ["trajectory", "disturbance", "load (kg)", "rate (Hz)", "controller"] + [h for _, h, _ in SUMMARY_FIELDS]
+    head = ["run", "trajectory", "disturbance", "load (kg)", "rate (Hz)", "controller"]
+    head += [h for _, h, _ in SUMMARY_FIELDS]
     lines = ["| " + " | ".join(_md(h) for h in head) + " |", "|" + "---|" * len(head)]
+    first_metric = head.index(SUMMARY_FIELDS[0][1])
     for r in rows:
         cells = [
+            str(r["name"]),
             str(r["trajectory"]),
             str(r["disturbance"]),
             f"{r['load_kg']:g}",
@@ -527,10 +628,10 @@ def summary_table(rows: Iterable[dict[str, Any]]) -> list[str]:
         ]
         for field, _, scale in SUMMARY_FIELDS:
             cells.append(_fmt(r.get(field), scale))
-        if best.get(tuple(r[k] for k in cell_keys)) == r.get("steady_rms_error_m"):
-            cells[5] = f"**{cells[5]}**"
+        if best.get(cell_key(r)) == r.get("steady_rms_error_m"):
+            cells[first_metric] = f"**{cells[first_metric]}**"
         if not r.get("finite", True):
-            cells[4] += " (diverged)"
+            cells[first_metric - 1] += " (diverged)"
         lines.append("| " + " | ".join(_md(c) for c in cells) + " |")
     return lines
 

@@ -166,13 +166,22 @@ def cmd_campaign_run(a: argparse.Namespace) -> int:
     check_campaign_dir(out, campaign, mode, a.force)  # before connecting to a stack
     _sigterm_as_interrupt()  # `kill` or `docker stop` ends a campaign the way Ctrl-C does
     kw: dict[str, Any] = {"force": a.force, "progress": not a.quiet, "report": not a.no_report, "mode": mode}
-    if a.live:
-        from services.live_experiment import LiveRunner
+    try:
+        if a.live:
+            from services.live_experiment import LiveRunner
 
-        with LiveRunner(a.connect, a.robot, quiet=a.quiet) as runner:
-            rows = run_campaign(campaign, out, runner=runner, **kw)
-    else:
-        rows = run_campaign(campaign, out, **kw)
+            with LiveRunner(a.connect, a.robot, quiet=a.quiet) as runner:
+                rows = run_campaign(campaign, out, runner=runner, **kw)
+        else:
+            rows = run_campaign(campaign, out, **kw)
+    except KeyboardInterrupt:
+        kept = "kept as recorded" if a.live else "discarded"
+        print(
+            f"\nwmr: interrupted; finished runs are in {out}/ (the unfinished one was {kept}); "
+            "run the same command again to resume",
+            file=sys.stderr,
+        )
+        return 130
     print(f"wrote {out}/summary.md and {out}/summary.json ({len(rows)} runs)")
     return 0 if all(r.get("finite") for r in rows) else 1
 

@@ -10,7 +10,13 @@ class ConfigError(ValueError):
 
 
 def require_finite(name: str, value: object) -> float:
-    """Return ``value`` as a float, or raise ConfigError naming ``name`` if it is not finite."""
+    """Return ``value`` as a float, or raise ConfigError naming ``name`` if it is not finite.
+
+    Only numbers count: text such as ``"3"`` (a quoted TOML value) and booleans are refused,
+    so a typo in a file is named instead of being taken for a number or failing later.
+    """
+    if isinstance(value, (str, bytes, bool)):
+        raise ConfigError(f"{name} must be a number, got {value!r}")
     try:
         f = float(value)  # type: ignore[arg-type]
     except (TypeError, ValueError):

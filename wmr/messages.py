@@ -161,6 +161,9 @@ class StartRequest(Message, frozen=True):
     trajectory_params: dict[str, Any] = {}
     controller: str = "dob"
     controller_params: dict[str, Any] = {}
+    #: the controller ends the run by itself this long after t0 (0: runs until
+    #: controller/stop). A script sets it so a crashed script cannot leave the robot driving.
+    duration_s: Annotated[float, Meta(ge=0, description="s; 0: no end")] = 0.0
 
 
 class Empty(Message, frozen=True):

@@ -233,6 +233,18 @@ def write_report(run: RunResult, metrics: dict[str, Any], path: pathlib.Path, ti
 _PANEL_KEYS = ("trajectory", "disturbance", "control_hz", "duration", "load_kg")
 
 
+_PLAIN = FuncFormatter(lambda v, _: f"{v:g}")
+
+
+def _minor_labels(leading: str) -> FuncFormatter:
+    """Label the minor log ticks whose leading digit is in ``leading`` (3 significant digits)."""
+    return FuncFormatter(lambda v, _: f"{v:.3g}" if f"{v:.1g}"[0] in leading else "")
+
+
+def _params_text(params: dict[str, Any] | None) -> str:
+    return " ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in (params or {}).items())
+
+
 def comparison_axis(cells: list[dict[str, Any]]) -> str | None:
     """The x axis of the comparison: the payload if it varies, else the control rate, else none."""
     for key in ("load_kg", "control_hz"):
@@ -250,29 +262,29 @@ def write_comparison(cells: list[dict[str, Any]], path: pathlib.Path, title: str
     is the same everywhere the x axis is the control rate, and when neither varies, the
     controllers side by side. Diverged runs are left out (the summary table marks them).
     """
+    from wmr.campaign import controller_label
+
     xkey = comparison_axis(cells)
     panel_keys = [
         k for k in _PANEL_KEYS if k != xkey and (k in ("trajectory", "disturbance") or len({c[k] for c in cells}) > 1)
     ]
     panels: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
-    for c in cells:
-        panels.setdefault(tuple(c[k] for k in panel_keys), []).append(c)
+    for c in cells:  # runs with other trajectory parameters (another radius) get a panel of their own
+        panels.setdefault((*(c[k] for k in panel_keys), _params_text(c.get("trajectory_params"))), []).append(c)
     n = len(panels)
     ncols = min(n, 3)
     nrows = math.ceil(n / ncols)
-    fig = Figure(figsize=(4.6 * ncols, 3.6 * nrows + 0.8), dpi=_DPI, layout="constrained")
+    fig = Figure(figsize=(max(4.6 * ncols, 7.0), 3.6 * nrows + 0.8), dpi=_DPI, layout="constrained")
     FigureCanvasAgg(fig)
     fig.suptitle(f"{title}: steady RMS tracking error", fontsize="x-large")
     axs = np.atleast_1d(fig.subplots(nrows, ncols, squeeze=False)).ravel()
-    from wmr.campaign import controller_label
-
     controllers = list(dict.fromkeys(controller_label(c) for c in cells))
     colours = {name: f"C{i % 10}" for i, name in enumerate(controllers)}
     units = {"control_hz": " Hz", "duration": " s", "load_kg": " kg"}
+    handles: dict[str, Any] = {}
     for ax, (key, members) in zip(axs, panels.items(), strict=False):
-        ax.set_title(
-            " / ".join(f"{v:.4g}{units[k]}" if k in units else str(v) for k, v in zip(panel_keys, key, strict=True))
-        )
+        words = [f"{v:.4g}{units[k]}" if k in units else str(v) for k, v in zip(panel_keys, key[:-1], strict=True)]
+        ax.set_title(" / ".join(words + ([key[-1]] if key[-1] else [])))
         for i, name in enumerate(controllers):
             pts = [c for c in members if controller_label(c) == name and c.get("steady_rms_error_m")]
             if not pts:
@@ -282,25 +294,30 @@ def write_comparison(cells: list[dict[str, Any]], path: pathlib.Path, title: str
             s = [c["steady_rms_error_m"] for c in pts]
             y = 1e3 * np.array([v["mean"] for v in s])
             spread = 1e3 * np.array([[v["mean"] - v["min"] for v in s], [v["max"] - v["mean"] for v in s]])
-            ax.errorbar(x, y, yerr=spread, marker="o", capsize=3, color=colours[name], label=name)
+            handles[name] = ax.errorbar(x, y, yerr=spread, marker="o", capsize=3, color=colours[name], label=name)
         ax.set_yscale("log")
-        ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))  # 20, not 2x10^1
+        ax.yaxis.set_major_formatter(_PLAIN)  # 20, not 2x10^1
         lo, hi = ax.get_ylim()
-        some = "123456789" if hi < 10 * lo else "25"  # within a decade, label every minor tick
-        ax.yaxis.set_minor_formatter(FuncFormatter(lambda v, _, some=some: f"{v:.3g}" if f"{v:.1g}"[0] in some else ""))
+        ax.yaxis.set_minor_formatter(_minor_labels("123456789" if hi < 10 * lo else "25"))  # in a decade: all
         ax.set_ylabel("steady RMS |e| (mm)")
         if xkey == "load_kg":
             ax.set_xlabel("payload (kg)")
+            loads = {c["load_kg"] for c in members}
+            if len(loads) == 1:  # one payload in this panel: a readable span around it
+                (v,) = loads
+                ax.set_xlim(v - 1.0, v + 1.0)
         elif xkey == "control_hz":
             ax.set_xscale("log")
+            ax.xaxis.set_major_formatter(_PLAIN)
+            ax.xaxis.set_minor_formatter(_minor_labels("25"))
             ax.set_xlabel("control rate (Hz)")
         else:
             ax.set_xticks(range(len(controllers)), controllers, rotation=30, ha="right")
         ax.grid(True, which="both", alpha=0.3)
     for ax in axs[n:]:
         ax.set_visible(False)
-    handles, labels = axs[0].get_legend_handles_labels()
-    if xkey is not None and handles:
-        fig.legend(handles, labels, loc="outside lower center", ncols=min(len(labels), 6))
+    if xkey is not None and handles:  # every controller of every panel, in campaign order
+        names = [c for c in controllers if c in handles]
+        fig.legend([handles[c] for c in names], names, loc="outside lower center", ncols=min(len(names), 6))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=_DPI, format="png")

@@ -17,7 +17,7 @@ import numpy as np
 
 from wmr.controllers import Controller, make_controller
 from wmr.disturbances import DisturbanceProfile, load_profile
-from wmr.errors import ConfigError, require_non_negative, require_positive
+from wmr.errors import ConfigError, require_finite, require_non_negative, require_positive
 from wmr.model import (
     advance,
     body_velocity,
@@ -51,6 +51,12 @@ COLUMNS = (
 )  # fmt: skip
 
 
+MIN_CONTROL_HZ = 1.0  #: Hz; slower than this is not a closed loop worth simulating
+MAX_RATE_HZ = 1e6  #: Hz, for control and physics
+MAX_PHYSICS_STEPS = 2e9  #: integration steps per run
+MAX_ROWS = 1e7  #: control steps per run: the time series keeps one row each (~2.3 GB at this size)
+
+
 @dataclass(frozen=True)
 class ExperimentConfig:
     """Everything that defines one run. ``resolved()`` turns names into parameters."""
@@ -77,23 +83,38 @@ class ExperimentConfig:
     inner_loop: InnerLoopParams = field(default_factory=InnerLoopParams)
 
     def __post_init__(self) -> None:
-        require_positive("duration", self.duration)
-        require_positive("control_hz", self.control_hz)
-        require_positive("physics_hz", self.physics_hz)
-        require_non_negative("load_kg", self.load_kg)
-        require_non_negative("settle_s", self.settle_s)
-        require_non_negative("pose_noise_m", self.pose_noise_m)
-        require_non_negative("pose_noise_rad", self.pose_noise_rad)
-        require_non_negative("pose_latency_s", self.pose_latency_s)
+        def put(name: str, value: object) -> None:  # frozen: store the checked, converted value
+            object.__setattr__(self, name, value)
+
+        for name in ("duration", "control_hz", "physics_hz"):
+            put(name, require_positive(name, getattr(self, name)))
+        for name in ("load_kg", "settle_s", "pose_noise_m", "pose_noise_rad", "pose_latency_s"):
+            put(name, require_non_negative(name, getattr(self, name)))
+        for name in ("trajectory", "controller", "disturbance"):
+            if not isinstance(getattr(self, name), str) or not getattr(self, name):
+                raise ConfigError(f"{name} must be a name, got {getattr(self, name)!r}")
+        for name in ("trajectory_params", "controller_params"):
+            if not isinstance(getattr(self, name), dict):
+                raise ConfigError(f"{name} must be a table of name = value, got {getattr(self, name)!r}")
+        if not MIN_CONTROL_HZ <= self.control_hz <= MAX_RATE_HZ:
+            raise ConfigError(
+                f"control_hz must be within {MIN_CONTROL_HZ:g}..{MAX_RATE_HZ:g} Hz, got {self.control_hz!r}"
+            )
+        if self.physics_hz > MAX_RATE_HZ:
+            raise ConfigError(f"physics_hz must be at most {MAX_RATE_HZ:g} Hz, got {self.physics_hz!r}")
+        if self.duration * self.physics_hz > MAX_PHYSICS_STEPS or self.duration * self.control_hz > MAX_ROWS:
+            raise ConfigError(
+                f"duration {self.duration:g} s is too long at these rates (more than {MAX_PHYSICS_STEPS:.0e} "
+                f"integration steps or {MAX_ROWS:.0e} control steps); split it into shorter runs"
+            )
         if self.control_hz > self.physics_hz:
             raise ConfigError(f"control_hz ({self.control_hz}) cannot exceed physics_hz ({self.physics_hz})")
         if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
             raise ConfigError(f"seed must be a whole number >= 0, got {self.seed!r}")
-        if len(self.initial_offset) != 3:
-            raise ConfigError("initial_offset must be (along, left, heading)")
-        for i, v in enumerate(self.initial_offset):
-            if not math.isfinite(float(v)):
-                raise ConfigError(f"initial_offset[{i}] must be finite, got {v!r}")
+        offset = self.initial_offset
+        if not isinstance(offset, (tuple, list)) or len(offset) != 3:
+            raise ConfigError(f"initial_offset must be [along, left, heading] (m, m, rad), got {offset!r}")
+        put("initial_offset", tuple(require_finite(f"initial_offset[{i}]", v) for i, v in enumerate(offset)))
 
 
 @dataclass

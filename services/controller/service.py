@@ -226,9 +226,20 @@ class Run:
     trajectory: Trajectory
     controller: Controller
     t0: float  #: wall-clock start, s since the epoch; t_run = pose.stamp - t0
+    duration_s: float = 0.0  #: the run ends by itself at t_run = duration_s (0: never)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"t0": self.t0, "trajectory": self.trajectory.params(), "controller": self.controller.params()}
+        return {
+            "t0": self.t0,
+            "duration_s": self.duration_s,
+            "trajectory": self.trajectory.params(),
+            "controller": self.controller.params(),
+        }
+
+    def end(self) -> float | None:
+        """Run time at which the run is over: its duration or the trajectory's end (None: never)."""
+        ends = [e for e in (self.duration_s or None, trajectory_end(self.trajectory)) if e is not None]
+        return min(ends) if ends else None
 
 
 def build_run(data: Mapping[str, Any], robot: RobotParams) -> Run:
@@ -242,9 +253,12 @@ def build_run(data: Mapping[str, Any], robot: RobotParams) -> Run:
     if not isinstance(ctrl_p, dict) or not isinstance(ctrl_p.get("name"), str):
         raise ValueError("controller is not an object with a name")
     traj_p, ctrl_p = dict(traj_p), dict(ctrl_p)
+    duration = data.get("duration_s", 0.0)
+    if isinstance(duration, bool) or not isinstance(duration, (int, float)) or not duration >= 0:
+        raise ValueError(f"duration_s {duration!r} is not a duration")
     traj = make_trajectory(traj_p.pop("name"), **traj_p)
     ctrl = make_controller(ctrl_p.pop("name"), robot, ctrl_p)
-    return Run(traj, ctrl, float(t0))
+    return Run(traj, ctrl, float(t0), float(duration))
 
 
 def trajectory_end(traj: Trajectory) -> float | None:
@@ -388,6 +402,10 @@ class ControllerService:
         run = self.run
         assert run is not None
         t_run = p.stamp - run.t0
+        end = run.end()
+        if end is not None and t_run >= end:
+            self.finish(t, end, p.stamp)
+            return
         try:
             ref = run.trajectory.sample(t_run)
             if self.ramp is not None:
@@ -474,6 +492,10 @@ class ControllerService:
     def tick(self) -> None:
         """Deadman check, and the idle-rate zero command and status while not running."""
         t = self.clock()
+        if self.run is not None and self.state == DEADMAN:
+            end = self.run.end()
+            if end is not None and t - self.run.t0 >= end:  # no pose comes to end it in step()
+                self.finish(t, end, 0.0)
         if self.state == RUNNING:
             since = max(self.newest_valid_stamp, self.running_since)
             if t - since > self.cfg.deadman_s:
@@ -564,13 +586,24 @@ class ControllerService:
             return CommandReply(ok=False, error=str(exc))
         except (TypeError, ValueError) as exc:
             return CommandReply(ok=False, error=f"controller {req.controller!r}: bad parameters: {exc}")
+        duration = req.duration_s
+        if not (math.isfinite(duration) and duration >= 0.0):
+            return CommandReply(ok=False, error=f"duration_s must be zero (no end) or positive, got {duration!r}")
         t0 = self.clock()
-        self.run = Run(traj, ctrl, t0)
+        self.run = Run(traj, ctrl, t0, duration)
         self.state, self.reason, self.deadman_cause, self.running_since = RUNNING, "tracking", "", t0
         self.begin_ramp("start")
         log.info("started %s with %s, t0 = %.3f", traj.name, ctrl.name, t0)
         detail = {"state": self.state, "t_run": 0.0, "ramp_s": self.cfg.ramp_s, **self.run.to_dict()}
         return CommandReply(ok=True, detail=self.persist(detail))
+
+    def finish(self, t: float, end: float, pose_stamp: float) -> None:
+        """The run reached its end (duration or the trajectory's last point): zero and idle."""
+        log.info("run finished at t_run = %.1f s", end)
+        self.run, self.ramp = None, None
+        self.state, self.reason = IDLE, f"run finished at t_run = {end:.1f} s"
+        self.publish_zero(t, "stopped", pose_stamp=pose_stamp)
+        self.persist({"state": self.state})
 
     def on_stop(self, req: Empty) -> CommandReply:
         t = self.clock()
@@ -663,7 +696,7 @@ class ControllerService:
             log.warning("ignoring state file %s: %s", path, exc)
             return
         t = self.clock()
-        end = trajectory_end(run.trajectory)
+        end = run.end()
         if end is not None and t - run.t0 > end:
             log.info("persisted run ended %.1f s ago; not resuming", t - run.t0 - end)
             return
