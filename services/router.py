@@ -20,7 +20,6 @@ import os
 import re
 import signal
 import sys
-from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -89,8 +88,13 @@ def zenoh_error_text(exc: BaseException, where: bool = True) -> str:
 
 def load_zenoh_file(path: str) -> zenoh.Config:
     """``zenoh.Config.from_file(path)``, or ConfigError "zenoh config PATH: the problem"."""
-    if not Path(path).is_file():
-        raise ConfigError(f"zenoh config {path}: no such file")
+    try:
+        with open(path, "rb"):  # the reasons zenoh's parser would not name clearly
+            pass
+    except FileNotFoundError:
+        raise ConfigError(f"zenoh config {path}: no such file") from None
+    except OSError as exc:  # permission denied (also on a folder on the way), a folder, ...
+        raise ConfigError(f"zenoh config {path}: cannot read it: {exc.strerror}") from None
     try:
         return zenoh.Config.from_file(path)
     except Exception as exc:  # zenoh.ZError with the parser's message

@@ -5,6 +5,7 @@ compared with what `wmr up` runs; the Dockerfile's install steps with the Makefi
 
 from __future__ import annotations
 
+import argparse
 import importlib
 import importlib.util
 import json
@@ -16,7 +17,7 @@ import subprocess
 import sys
 from argparse import Namespace
 from functools import cache
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 import pytest
@@ -373,18 +374,368 @@ def test_zenoh_files_load_and_match_the_compose_ports() -> None:
     assert {p["target"] for p in router["ports"]} == {7447, 7448}
 
 
+# --- docker/README.md: its commands, as a new user would type them ----------------------------
+
+README = DOCKER / "README.md"
+#: what the README's shell lines substitute, for the checks (a uid, this folder)
+SHELL_VALUES = {"$(id -u)": "1000", "$(id -g)": "1000", "$PWD": str(DOCKER)}
+SEPARATORS = {";", "&&", "||", "|", "&", ">", ">>", "<", "(", ")"}
+
+
+def readme_blocks() -> list[str]:
+    """The ```sh blocks of docker/README.md."""
+    return re.findall(r"```sh\n(.*?)```", README.read_text(), re.S)
+
+
+def logical_lines(block: str) -> list[str]:
+    """A block's commands: continuation lines joined, quotes spanning lines kept together,
+    here-document bodies dropped."""
+    out: list[str] = []
+    pending = ""
+    heredoc: str | None = None
+    for line in block.splitlines():
+        if heredoc is not None:
+            if line.strip() == heredoc:
+                heredoc = None
+            continue
+        pending = f"{pending}\n{line}" if pending else line
+        if pending.endswith("\\"):
+            pending = pending[:-1]
+            continue
+        try:
+            shlex.split(pending, comments=True)
+        except ValueError:  # a quote still open
+            continue
+        if m := re.search(r"<<-?\s*'?\"?(\w+)", pending):
+            heredoc = m[1]
+        out.append(pending)
+        pending = ""
+    assert not pending and heredoc is None, (pending, heredoc)
+    return out
+
+
+def words(line: str) -> list[str]:
+    lexer = shlex.shlex(line, posix=True, punctuation_chars=True)
+    lexer.whitespace_split = True
+    return list(lexer)
+
+
+def substitute(text: str) -> str:
+    for k, v in SHELL_VALUES.items():
+        text = text.replace(k, v)
+    return text
+
+
+def expand(tokens: list[str], variables: dict[str, str]) -> list[str]:
+    """``$NAME`` words split into the variable's words; known substitutions made; any other
+    ``$...`` left becomes ``1``."""
+    out: list[str] = []
+    for tok in tokens:
+        if tok.startswith("$") and tok[1:] in variables:
+            out += expand(shlex.split(substitute(variables[tok[1:]])), variables)
+            continue
+        out.append(re.sub(r"\$\{[^}]*\}|\$\([^)]*\)|\$\w+", "1", substitute(tok)))
+    return out
+
+
+def readme_commands() -> list[list[list[str]]]:
+    """Per block, its commands as words, shell variables the block sets expanded."""
+    blocks = []
+    for block in readme_blocks():
+        variables: dict[str, str] = {}
+        commands = []
+        for line in logical_lines(block):
+            tokens = words(line)
+            if len(tokens) == 1 and re.fullmatch(r"[A-Z_]+=.*", tokens[0], re.S):
+                name, _, value = tokens[0].partition("=")
+                variables[name] = value
+                continue
+            command: list[str] = []
+            for tok in expand(tokens, variables):
+                if tok in SEPARATORS:
+                    if command:
+                        commands.append(command)
+                    command = []
+                else:
+                    command.append(tok)
+            if command:
+                commands.append(command)
+        blocks.append(commands)
+    return blocks
+
+
+def wmr_invocations(tokens: list[str]) -> list[list[str]]:
+    """The ``wmr CMD ...`` argv lists in a command (after docker run IMAGE, env prefixes...)."""
+    known = {*DELEGATED, "experiment", "campaign", "list", "keys"}
+    return [
+        ["wmr", *tokens[i + 1 :]]
+        for i, tok in enumerate(tokens)
+        if (tok == "wmr" or tok.endswith("/bin/wmr")) and i + 1 < len(tokens) and tokens[i + 1] in known
+    ]
+
+
+def inline_wmr_commands() -> list[list[str]]:
+    """``wmr ...`` inside the README's `inline code` (prose, tables), as words."""
+    text = re.sub(r"```.*?```", "", README.read_text(), flags=re.S)
+    out = []
+    for span in re.findall(r"`([^`]+)`", text):
+        try:
+            tokens = shlex.split(span.replace("\n", " "))
+        except ValueError:
+            continue
+        out += wmr_invocations(tokens)
+    return out
+
+
+def wmr_parser(argv: list[str]) -> tuple[argparse.ArgumentParser, list[str]]:
+    """The parser of ``wmr CMD ...`` (the service's own for a delegated command) and its args."""
+    from wmr.cli import build_parser
+
+    if argv[1] in DELEGATED:
+        return importlib.import_module(DELEGATED[argv[1]][0]).build_parser(), argv[2:]
+    return build_parser(), argv[1:]
+
+
+def leaf_parser(argv: list[str]) -> argparse.ArgumentParser:
+    """The parser that takes the flags of ``wmr CMD [SUB] ...`` (subcommands followed)."""
+    parser, rest = wmr_parser(argv)
+    while rest:
+        subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        if not subs or rest[0] not in subs[0].choices:
+            break
+        parser, rest = subs[0].choices[rest[0]], rest[1:]
+    return parser
+
+
 def test_the_readme_commands_exist() -> None:
     """Every `wmr CMD [SUB]` in docker/README.md answers --help; compose service names exist."""
-    text = (DOCKER / "README.md").read_text()
-    blocks = "\n".join(re.findall(r"```sh\n(.*?)```", text, re.S))
     used = set()
-    for cmd, sub in re.findall(r"\bwmr ([a-z][a-z_-]*)(?: ([a-z]+))?", blocks):
-        used.add((cmd, sub if cmd in ("calibrate", "markers", "campaign") else ""))
-    for command, r in help_of(*(tuple(filter(None, u)) for u in used)).items():
+    for argv in [a for block in readme_commands() for c in block for a in wmr_invocations(c)] + inline_wmr_commands():
+        sub = argv[2] if argv[1] in ("calibrate", "markers", "campaign") and len(argv) > 2 else ""
+        used.add(tuple(filter(None, (argv[1], sub))))
+    assert {("campaign", "run"), ("experiment",), ("motor_bridge",), ("status",), ("health",)} <= used
+    for command, r in help_of(*used).items():
         assert r.returncode == 0, (command, r.stderr)
     names = set(all_services())
-    for name in re.findall(r"docker compose (?:exec|stop|logs|cp|up -d|run --rm --no-deps) ([a-z][a-z_-]*)", blocks):
+    for name in re.findall(
+        r"docker compose (?:exec|stop|logs|cp|up -d|run --rm --no-deps) ([a-z][a-z_-]*)", "\n".join(readme_blocks())
+    ):
         assert name in names, name
+
+
+def test_the_readme_wmr_commands_parse() -> None:
+    """Every `wmr` command of the README's shell blocks parses with its own parser, flags and
+    values; every flag the prose names after `wmr CMD` is one the command has."""
+    blocks = [a for block in readme_commands() for c in block for a in wmr_invocations(c)]
+    assert len(blocks) >= 15, blocks
+    for argv in blocks:
+        parser, args = wmr_parser(argv)
+        try:
+            parser.parse_args(args)
+        except SystemExit as exc:
+            raise AssertionError(f"docker/README.md: {shlex.join(argv)} does not parse ({exc})") from None
+    for argv in inline_wmr_commands():
+        parser = leaf_parser(argv)
+        for flag in argv[2:]:
+            if flag.startswith("--"):
+                assert flag.split("=")[0] in parser._option_string_actions, f"`{shlex.join(argv)}`: no {flag}"
+
+
+def test_the_readme_tools_without_zenoh_config_say_so() -> None:
+    """The commands the README says take no --zenoh-config (they read WMR_ZENOH_CONFIG) have
+    none, and those it says take it have it."""
+    text = " ".join(README.read_text().split())
+    m = re.search(
+        r"The services, `wmr health` and `wmr record` also take them as flags .*? but have no `--zenoh-config`", text
+    )
+    assert m, "docker/README.md no longer says which commands lack --zenoh-config"
+    with_it = re.findall(r"`wmr ([a-z ]+)`", m[0].split(";")[0])
+    without = re.findall(r"`wmr ([a-z ]+)`", m[0].split(";")[1])
+    assert with_it == ["health", "record"] and without == ["status", "experiment", "campaign run"], m[0]
+    for names, present in ((with_it, True), (without, False)):
+        for name in names:
+            parser = leaf_parser(["wmr", *name.split()])
+            assert ("--zenoh-config" in parser._option_string_actions) is present, name
+            assert {"--connect", "--robot"} <= set(parser._option_string_actions), name
+    for name, svc in all_services().items():  # "the services" (the router reads no client file)
+        if name == "router":
+            continue
+        parser = leaf_parser(wmr_argv(svc["command"]))
+        assert "--zenoh-config" in parser._option_string_actions, svc["command"]
+
+
+def compose_subcommands(block: list[list[str]]) -> list[tuple[str, list[str]]]:
+    """(subcommand, its arguments) of each `docker compose` command of a block, in order."""
+    out = []
+    for command in block:
+        for i in range(len(command) - 2):
+            if command[i : i + 2] == ["docker", "compose"]:
+                rest = command[i + 2 :]
+                while rest and rest[0].startswith("-"):  # global flags: --profile NAME
+                    rest = rest[2:] if rest[0] in ("--profile", "-f", "--env-file") else rest[1:]
+                if rest:
+                    out.append((rest[0], rest[1:]))
+                break
+    return out
+
+
+def test_the_readme_copies_results_out_before_down() -> None:
+    """`docker compose cp` needs the dashboard's container: never right after a `down`."""
+    copies = 0
+    for block in readme_commands():
+        running = True
+        for sub, _ in compose_subcommands(block):
+            if sub == "down":
+                running = False
+            elif sub == "up":
+                running = True
+            elif sub == "cp":
+                copies += 1
+                assert running, "docker/README.md: `docker compose cp` after `down` in\n" + str(block)
+    assert copies >= 2
+
+
+RUN_VALUE_FLAGS = {"--user", "-u", "-v", "--volume", "-w", "--workdir", "-e", "--env", "--entrypoint", "--name", "-p"}
+
+
+def compose_run(args: list[str]) -> tuple[dict[str, list[str]], str, list[str]]:
+    """``docker compose run ARGS``: (options with their values, service, command)."""
+    opts: dict[str, list[str]] = {}
+    i = 0
+    while args[i].startswith("-"):
+        if args[i] in RUN_VALUE_FLAGS:
+            opts.setdefault(args[i], []).append(args[i + 1])
+            i += 2
+        else:
+            opts.setdefault(args[i], []).append("")
+            i += 1
+    return opts, args[i], args[i + 1 :]
+
+
+def test_the_readme_compose_commands_pass_the_real_binarys_parser(tmp_path: Path) -> None:
+    """The README's `docker compose run/exec/cp/stop/logs` lines, flags and service names, through
+    the real binary against a Docker socket that does not exist: each must get as far as asking
+    the engine (an unknown flag or service fails before)."""
+    lines = [
+        [sub, *args]
+        for block in readme_commands()
+        for sub, args in compose_subcommands(block)
+        if sub in ("run", "exec", "cp", "stop", "logs")
+    ]
+    assert len([line for line in lines if line[0] == "run"]) >= 8, lines
+    env = {"DOCKER_HOST": f"unix://{tmp_path}/no-docker.sock", "DOCKER_CONFIG": str(tmp_path)}
+    clean = {k: v for k, v in os.environ.items() if not k.startswith(("WMR_", "COMPOSE_", "DOCKER_"))}
+    procs = [
+        subprocess.Popen(
+            [str(compose_binary()), "-f", str(COMPOSE_FILE), *line],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env={**clean, **env},
+            cwd=DOCKER,
+        )
+        for line in lines
+    ]
+    for line, p in zip(lines, procs, strict=True):
+        _, err = p.communicate(timeout=60)
+        assert p.returncode != 0 and "Cannot connect to the Docker daemon" in err, (line, err)
+    # and the binary does refuse what is wrong, before it asks the engine
+    for bad, needle in ((["run", "--bogus", "recorder"], "unknown flag"), (["stop", "nosuch"], "no such service")):
+        r = compose(*bad, env=env)
+        assert r.returncode != 0 and needle in r.stderr, (bad, r.stderr)
+
+
+def test_the_readme_bind_mounts_exist_or_are_made_first() -> None:
+    """A `-v HOST:...` folder of `docker run`/`docker compose run` is in the repository, or the
+    block makes it before (docker would create it owned by root, unwritable with --user)."""
+    ignored_dirs = [line.strip("/") for line in (ROOT / ".gitignore").read_text().split() if line.endswith("/")]
+    mounts = 0
+    for block in readme_commands():
+        made: set[Path] = set()
+        for command in block:
+            if command[:2] == ["mkdir", "-p"]:
+                made |= {(DOCKER / d).resolve() for d in command[2:]}
+            for i, tok in enumerate(command[:-1]):
+                if tok in ("-v", "--volume") and command[i + 1].startswith("/"):
+                    source = Path(command[i + 1].split(":")[0]).resolve()
+                    mounts += 1
+                    in_repo = source.is_dir() and not any(
+                        source == ROOT / d or ROOT / d in source.parents for d in ignored_dirs
+                    )
+                    assert in_repo or source in made, f"docker/README.md mounts {source} before making it"
+    assert mounts >= 4
+
+
+def readme_campaign() -> tuple[dict[str, list[str]], str, list[str]]:
+    (run,) = [
+        compose_run(args)
+        for block in readme_commands()
+        for sub, args in compose_subcommands(block)
+        if sub == "run" and "campaign" in args
+    ]
+    return run
+
+
+def test_the_readme_live_campaign_runs_from_a_container() -> None:
+    """The README's live campaign: the repository's campaign file mounted read-only, the results
+    into a mounted host folder written as the user, `wmr campaign run --live` flags that parse,
+    and a service whose command it may replace."""
+    from wmr.campaign import load_campaign
+    from wmr.cli import build_parser
+
+    opts, service, command = readme_campaign()
+    assert service in all_services() and all_services()[service].get("entrypoint") is None
+    assert "ENTRYPOINT" not in dict(stages((ROOT / "Dockerfile").read_text())[-1])  # run's command is all
+    assert "--rm" in opts and "--no-deps" in opts and opts.get("--user") == ["1000:1000"]
+    mounts = {}
+    for spec in opts["-v"]:
+        source, target, *mode = spec.split(":")
+        mounts[target] = (Path(source).resolve(), mode)
+    a = build_parser().parse_args(command[1:])
+    assert command[:3] == ["wmr", "campaign", "run"] and a.live and a.connect == "tcp/router:7447"
+    file, out = PurePosixPath(a.file), PurePosixPath(a.out)
+    (read,) = [t for t in mounts if PurePosixPath(t) in file.parents]
+    assert mounts[read][1] == ["ro"] and mounts[read][0] == ROOT / "experiments"
+    host_file = mounts[read][0] / file.relative_to(read)
+    assert load_campaign(host_file).runs
+    (write,) = [t for t in mounts if PurePosixPath(t) in out.parents]
+    assert mounts[write][1] == [] and mounts[write][0] == ROOT / "runs"
+    assert not str(out).startswith(("/recordings", "/state", "/config", "/zenoh"))
+    # the service's own environment gives the campaign its robot and router
+    env = all_services()[service]["environment"]
+    assert env["WMR_CONNECT"] == a.connect and env["WMR_ROBOT"]
+
+
+def test_the_readme_probe_uses_the_services_baud_rate(tmp_path: Path) -> None:
+    """Hardware step 0: the .env lines and the probe's --baud, run by sh in a copy of this
+    folder with another rate, give the rate compose gives motor_bridge-serial."""
+    block = next(b for b in readme_blocks() if "--probe" in b)
+    probe = next(
+        a for c in next(cs for cs in readme_commands() if any("--probe" in c for c in cs)) for a in wmr_invocations(c)
+    )
+    assert options(probe[2:])["--baud"] and "--probe" in probe and probe[3] == "/dev/ttyACM0"
+    heredoc = re.search(r"^cat >> \.env <<'EOF'\n.*?^EOF\n", block, re.M | re.S)
+    assign = re.search(r"^WMR_SERIAL_BAUD=\$\(.*$", block, re.M)
+    assert heredoc and assign and '--baud "${WMR_SERIAL_BAUD}"' in block
+    assert "WMR_SERIAL_BAUD=115200\n" in heredoc[0]
+    setup = heredoc[0].replace("115200", "57600")
+    folder = tmp_path / "docker"
+    shutil.copytree(DOCKER, folder, ignore=shutil.ignore_patterns("certs", "secrets"))
+    script = f'{setup}{assign[0]}\nprintf %s "$WMR_SERIAL_BAUD"'
+    r = subprocess.run(["sh", "-eu", "-c", script], cwd=folder, capture_output=True, text=True, timeout=30)
+    assert r.returncode == 0 and r.stdout == "57600", (r.stdout, r.stderr)
+    svc = normalized(file=folder / "compose.yaml")["services"]["motor_bridge-serial"]
+    assert options(wmr_argv(svc["command"])[2:])["--baud"] == "57600"
+
+
+def test_the_readme_tls_bind_is_the_lan_address_not_every_interface() -> None:
+    """The robot's .env publishes 7448 on its LAN address, and the README says why: published
+    ports bypass the host firewall."""
+    text = README.read_text()
+    assert "WMR_ZENOH_TLS_BIND=192.168.1.10" in text and "WMR_ZENOH_TLS_BIND=0.0.0.0" not in text
+    assert "DOCKER-USER" in text and "ufw" in text
+    lan = normalized(env={"WMR_ZENOH_TLS_BIND": "192.168.1.10"})["services"]["router"]["ports"]
+    assert {p["target"]: p["host_ip"] for p in lan} == {7447: "127.0.0.1", 7448: "192.168.1.10"}
 
 
 # --- Dockerfile and .dockerignore -------------------------------------------------------------

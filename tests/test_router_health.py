@@ -13,6 +13,7 @@ import shutil
 import signal
 import socket
 import subprocess
+import tempfile
 import threading
 import time
 from collections.abc import Iterator
@@ -246,22 +247,57 @@ def readme_cert_block() -> str:
     return block[1]
 
 
+#: the image's user and group (Dockerfile: WMR_UID), and someone else on the robot
+CONTAINER_UID, OTHER_UID = 10001, 10002
+AS_ROOT = os.getuid() == 0 and shutil.which("setpriv") is not None
+
+
+def as_user(uid: int, argv: list[str]) -> list[str]:
+    """``argv`` run as ``uid`` with the same gid and no other group, as a container's process."""
+    return ["setpriv", "--reuid", str(uid), "--regid", str(uid), "--clear-groups", *argv]
+
+
 @pytest.fixture(scope="module")
-def lab(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """docker/README.md's certificate and password commands, run for localhost / 127.0.0.1."""
+def lab() -> Iterator[Path]:
+    """docker/README.md's certificate and password commands, run for localhost / 127.0.0.1, in
+    a folder other users may enter (pytest's own temporary folders are its owner's alone). The
+    block's `sudo` is dropped as root; as another user `chgrp` takes the user's own group."""
     if shutil.which("openssl") is None:
         pytest.fail("openssl is needed to make the test certificates (Debian: apt-get install openssl)")
-    root = tmp_path_factory.mktemp("lab")
-    (root / "zenoh").mkdir()
-    shutil.copy(ZENOH_DIR / "client-auth.json5", root / "zenoh")
-    script = readme_cert_block().replace("robot.local", "localhost").replace("192.168.1.10", "127.0.0.1")
-    r = subprocess.run(["sh", "-eu", "-c", script], cwd=root, capture_output=True, text=True, timeout=60)
-    assert r.returncode == 0, r.stderr
-    zdir = root / "zenoh"
-    for user in ("robot", "laptop"):  # the container path of the CA, here
-        f = zdir / "secrets" / f"{user}.json5"
-        f.write_text(f.read_text().replace("/zenoh/certs/ca.pem", str(zdir / "certs" / "ca.pem")))
-    return zdir
+    root = Path(tempfile.mkdtemp(prefix="wmr-lab-"))
+    try:
+        root.chmod(0o755)
+        (root / "zenoh").mkdir(mode=0o755)
+        shutil.copy(ZENOH_DIR / "client-auth.json5", root / "zenoh")
+        script = readme_cert_block().replace("robot.local", "localhost").replace("192.168.1.10", "127.0.0.1")
+        assert "sudo chgrp 10001 " in script
+        script = (
+            script.replace("sudo ", "")
+            if os.getuid() == 0
+            else script.replace("sudo chgrp 10001 ", f"chgrp {os.getgid()} ")
+        )
+        r = subprocess.run(["sh", "-eu", "-c", script], cwd=root, capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stderr
+        zdir = root / "zenoh"
+        for user in ("robot", "laptop"):  # the container path of the CA, here (the file keeps its mode)
+            f = zdir / "secrets" / f"{user}.json5"
+            f.write_text(f.read_text().replace("/zenoh/certs/ca.pem", str(zdir / "certs" / "ca.pem")))
+        yield zdir
+    finally:
+        shutil.rmtree(root)
+
+
+def lab_router_args(lab: Path, *endpoints: str) -> list[str]:
+    """``wmr router`` with docker/zenoh/router-tls.json5, its /zenoh/... paths pointed at ``lab``."""
+    certs, secrets = lab / "certs", lab / "secrets"
+    cfg = [
+        f'transport/link/tls/listen_certificate:"{certs / "router.pem"}"',
+        f'transport/link/tls/listen_private_key:"{certs / "router-key.pem"}"',
+        f'transport/link/tls/root_ca_certificate:"{certs / "ca.pem"}"',
+        f"transport/auth/usrpwd/dictionary_file:{secrets / 'users.txt'}",  # a bare path: taken as a string
+    ]
+    listen = [a for e in endpoints for a in ("--listen", e)]
+    return ["--config", str(ZENOH_DIR / "router-tls.json5"), *listen, *[a for c in cfg for a in ("--cfg", c)]]
 
 
 def test_the_readme_makes_certificates_and_passwords(lab: Path) -> None:
@@ -273,7 +309,7 @@ def test_the_readme_makes_certificates_and_passwords(lab: Path) -> None:
         cfg = zenoh.Config.from_file(str(lab / "secrets" / f"{user}.json5"))
         assert cfg.get_json("transport/auth/usrpwd/user") == f'"{user}"'
         assert cfg.get_json("transport/auth/usrpwd/password") == f'"{password}"'
-    assert oct((lab / "certs" / "router-key.pem").stat().st_mode & 0o777) == "0o600"
+    assert (lab / "certs" / "router-key.pem").stat().st_mode & 0o777 == 0o640
     text = subprocess.run(
         ["openssl", "x509", "-in", str(lab / "certs" / "router.pem"), "-noout", "-text"],
         capture_output=True,
@@ -281,6 +317,84 @@ def test_the_readme_makes_certificates_and_passwords(lab: Path) -> None:
         check=True,
     ).stdout
     assert "DNS:localhost" in text and "IP Address:127.0.0.1" in text
+
+
+def test_the_readme_file_modes_serve_the_container_user_and_the_owner(lab: Path) -> None:
+    """The block's modes: the host user (the files' owner) reads every file; group 10001, the
+    image's user's (uid 10001), enters secrets/ and reads what the router (its key, users.txt)
+    and the robot's clients (robot.json5) need; no secret is readable by anyone else."""
+    group = CONTAINER_UID if os.getuid() == 0 else os.getgid()
+    certs, secrets = lab / "certs", lab / "secrets"
+    expected = {
+        secrets: 0o750,
+        certs / "router-key.pem": 0o640,
+        secrets / "users.txt": 0o640,
+        secrets / "robot.json5": 0o640,
+        secrets / "laptop.json5": 0o600,
+        certs / "ca-key.pem": 0o600,
+        certs / "ca.pem": 0o644,
+        certs / "router.pem": 0o644,
+    }
+    for path, mode in expected.items():
+        st = path.stat()
+        assert st.st_mode & 0o777 == mode, (path.name, oct(st.st_mode & 0o777))
+        assert st.st_uid == os.getuid() and st.st_mode & 0o400, path.name  # the owner reads it (robot.json5 too)
+        if mode in (0o750, 0o640):  # the ones group 10001 reads
+            assert st.st_gid == group, (path.name, st.st_gid)
+    assert {p.name for p in secrets.iterdir()} == {"users.txt", "robot.json5", "laptop.json5"}
+    for path in [*secrets.iterdir(), secrets, certs / "router-key.pem", certs / "ca-key.pem"]:
+        assert path.stat().st_mode & 0o007 == 0, path.name  # never world-readable
+
+
+@pytest.mark.skipif(not AS_ROOT, reason="setpriv needs root to run as uid 10001")
+def test_uid_10001_reads_what_the_router_and_clients_need_and_no_more(lab: Path) -> None:
+    """As the containers' user (uid and gid 10001, no other group): the router's and the robot's
+    files open, the laptop's secret and the CA key do not; another user opens no secret."""
+    certs, secrets = lab / "certs", lab / "secrets"
+    readable = [certs / "router.pem", certs / "router-key.pem", certs / "ca.pem", secrets / "users.txt"]
+    readable.append(secrets / "robot.json5")
+    secret = [secrets / "laptop.json5", certs / "ca-key.pem"]
+
+    def opens(uid: int, path: Path) -> bool:
+        r = subprocess.run(as_user(uid, ["cat", str(path)]), capture_output=True, text=True, timeout=10)
+        assert r.returncode == 0 or "Permission denied" in r.stderr, r.stderr
+        return r.returncode == 0
+
+    assert [p.name for p in readable if not opens(CONTAINER_UID, p)] == []
+    assert [p.name for p in secret if opens(CONTAINER_UID, p)] == []
+    others = [p.name for p in [*readable, *secret] if p.name not in ("ca.pem", "router.pem") and opens(OTHER_UID, p)]
+    assert others == []
+
+
+@pytest.mark.skipif(not AS_ROOT, reason="setpriv needs root to run as uid 10001")
+def test_the_router_and_a_client_run_as_uid_10001_with_the_readme_files(lab: Path) -> None:
+    """`wmr router` with router-tls.json5 as uid 10001 reads its key, certificate and users.txt;
+    a client as uid 10001 logs in with robot.json5 over TLS and TCP (a container's process)."""
+    tls, tcp = f"tls/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.Popen(
+        as_user(CONTAINER_UID, wmr_command("router", *lab_router_args(lab, tls, tcp))),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env(),
+        cwd="/",
+    )
+    try:
+        assert proc.stdout is not None
+        banner = proc.stdout.readline()
+        assert "clients need TLS, user/password" in banner, (banner, proc.stderr.read() if proc.poll() else "")
+        robot = str(lab / "secrets" / "robot.json5")
+        for endpoint in (tls, tcp):
+            argv = wmr_command("health", "--router", "--connect", endpoint, "--timeout", "3", "--zenoh-config", robot)
+            r = subprocess.run(as_user(CONTAINER_UID, argv), capture_output=True, text=True, timeout=30, env=env())
+            assert r.returncode == 0, (endpoint, r.stdout, r.stderr)
+        # another user cannot use the robot's credentials: the file does not open
+        argv = wmr_command("health", "--router", "--connect", tcp, "--timeout", "1", "--zenoh-config", robot)
+        r = subprocess.run(as_user(OTHER_UID, argv), capture_output=True, text=True, timeout=30, env=env())
+        assert r.returncode != 0 and "Permission denied" in r.stderr and not r.stdout, (r.returncode, r.stderr)
+    finally:
+        proc.terminate()
+        proc.communicate(timeout=10)
 
 
 def test_tls_and_user_password_admit_the_right_clients_only(lab: Path, tmp_path: Path) -> None:
@@ -292,14 +406,7 @@ def test_tls_and_user_password_admit_the_right_clients_only(lab: Path, tmp_path:
     wrong.write_text(laptop.read_text().replace(password, "0" * 32))
     untrusting = tmp_path / "no-ca.json5"
     untrusting.write_text(laptop.read_text().replace(str(certs / "ca.pem"), "/etc/ssl/certs/ca-certificates.crt"))
-    cfg = [
-        f'transport/link/tls/listen_certificate:"{certs / "router.pem"}"',
-        f'transport/link/tls/listen_private_key:"{certs / "router-key.pem"}"',
-        f'transport/link/tls/root_ca_certificate:"{certs / "ca.pem"}"',
-        f"transport/auth/usrpwd/dictionary_file:{secrets / 'users.txt'}",  # a bare path: taken as a string
-    ]
-    args = ["--config", str(ZENOH_DIR / "router-tls.json5"), "--listen", tls, "--listen", tcp]
-    with Router(*args, *[a for c in cfg for a in ("--cfg", c)]) as router:
+    with Router(*lab_router_args(lab, tls, tcp)) as router:
         assert f"listening on {tls}, {tcp}" in router.banner and "clients need TLS, user/password" in router.banner
         assert health(tls, "--router", "--zenoh-config", str(laptop)).returncode == 0
         assert health(tcp, "--router", "--zenoh-config", str(robot)).returncode == 0
