@@ -2,7 +2,8 @@
 
 Starts a loopback zenoh router (in this process), ``wmr simulator``, ``wmr controller`` and
 ``wmr dashboard`` subprocesses, opens the page in two headless Chromium contexts (Debian's
-``/usr/bin/chromium``, driven by Playwright) and, while the robot runs the eight:
+``/usr/bin/chromium``, driven by Playwright, launched as :mod:`dashboard.chromium` says, like
+the browser test) and, while the robot runs the eight:
 
 - chart updates per second, counted in each page by a ``draw`` hook on the error chart's uPlot
   instance (and, as a cross-check, by how often the chart's data array is replaced), over 10 s;
@@ -35,21 +36,12 @@ from typing import Any
 import msgspec
 import zenoh
 
+from dashboard.chromium import launch_chromium
 from services.runtime import ZenohSettings, zenoh_config
 from wmr import keys
 from wmr.messages import ControllerStatus, decode
 
 ROBOT = "benchdash"
-CHROMIUM = "/usr/bin/chromium"
-ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 REPO = Path(__file__).resolve().parents[1]
 
 COUNT_JS = """() => {
@@ -190,13 +182,13 @@ def main() -> int:
     for name, argv in cmds.items():
         with open(tmp / f"{name}.log", "wb") as log:  # the child keeps its own descriptor
             procs[name] = subprocess.Popen([sys.executable, "-m", *argv], stdout=log, stderr=subprocess.STDOUT, env=env)
-    result: dict[str, Any] = {}
+    result: dict[str, Any] = {"dashboard_args": a.dashboard_args}
     try:
         for name in procs:
             wait_alive(session, name)
         tap = StatusTap(session)
         with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
+            browser = launch_chromium(pw)
             pages = []
             for _ in range(2):
                 w, h = (int(v) for v in a.viewport.split("x"))

@@ -4,12 +4,23 @@ It is a zenoh service like the others (liveliness ``alive/dashboard``, clean shu
 SIGINT/SIGTERM) that also runs a viser server. Zenoh samples are handed to the asyncio loop
 (:class:`services.runtime.Node`) and fed to a pure :class:`dashboard.state.DashboardState`; a
 render task draws that state into viser at a fixed rate (``--render-hz``, 15 by default),
-inside ``server.atomic()``, whatever the message rates. Every GUI element and scene node is
-the server's (not per client), so all browser tabs show the same state.
+inside ``server.atomic()``, whatever the message rates, and the 3D scene at a lower one
+(``--scene-hz``). Every GUI element and scene node is the server's (not per client), so all
+browser tabs show the same state.
 
 Viser calls the GUI callbacks on its own threads. They never call zenoh: they read the
 widgets and hand a coroutine to the dashboard's loop (:meth:`Dashboard.submit`), which sends
-the query and records the reply; the next frame shows it.
+the query and records the reply. The reply, like a change of the controller's state, is
+pushed to the status box at once (:meth:`Ui.render_status`), between frames.
+
+Why the scene is treated apart: each scene update makes every open tab render the WebGL scene
+(viser keeps rendering for a quarter of a second after each), and in a browser without a GPU
+those renders, done in software by the one GPU process all tabs share, hold up the pages' main
+threads, so the page applies nothing else meanwhile. Hence a low scene rate (2 Hz: a robot at
+0.2 m/s moves 10 cm between updates), no shadow maps, no update of nodes that did not move,
+and no scene update for ``--scene-hold`` seconds after a command button is pressed, so that
+the command's outcome (a GUI-only update, which the page applies as soon as it arrives) is not
+queued behind 3D renders.
 
 Commands: ``controller/start|stop|estop|clear|gains`` and ``sim/reset|payload|disturbance``;
 a refused command's error text is shown in the status box of every tab (and as a
@@ -68,6 +79,10 @@ from wmr.trajectories import TRAJECTORIES, Waypoints, make_trajectory
 
 log = logging.getLogger("wmr.dashboard")
 
+STILL_M = 0.002  #: a scene node that moved less than this ...
+STILL_RAD = 0.01  #: ... and turned less than this is not updated
+TRAIL_STILL_S = 2.0  #: the trail of a robot standing still is updated this often (it shortens)
+PUSH_GAP_S = 0.02  #: a regular frame comes at least this long after a status push (1/60 s is viser's window)
 END_MARGIN_S = 0.25  #: a load test runs this much past its last loop, so that loop counts as whole
 INITIAL_OFFSET = (-0.1, -0.1, 0.0)  #: where a reset puts the robot relative to D at t = 0 (as offline)
 ROBOT_FIELDS = ("r", "b", "wheel_speed_limit")  #: controller parameters that are the robot's, not gains
@@ -98,7 +113,8 @@ class DashboardConfig:
     host: str = "127.0.0.1"
     port: int = 8080
     render_hz: float = 15.0  #: chart and status updates per second sent to the browsers
-    scene_hz: float = 4.0  #: 3D scene updates per second (each one is a WebGL render in every tab)
+    scene_hz: float = 2.0  #: 3D scene updates per second (each one is a WebGL render in every tab)
+    scene_hold_s: float = 0.5  #: no scene updates for this long after a command button is pressed
     window_s: float = 20.0  #: initial chart window
     chart_points: int = 240  #: points per chart series (the data are resampled to this)
     trail_s: float = 20.0  #: length of the robot's trail in the scene
@@ -111,6 +127,8 @@ class DashboardConfig:
             raise ConfigError(f"--port must be within 1..65535, got {self.port}")
         if not 0.5 <= self.scene_hz <= 60.0:
             raise ConfigError(f"--scene-hz must be within 0.5..60, got {self.scene_hz}")
+        if not 0.0 <= self.scene_hold_s <= 5.0:
+            raise ConfigError(f"--scene-hold must be within 0..5 s, got {self.scene_hold_s}")
         if not 20 <= self.chart_points <= 5000:
             raise ConfigError(f"--chart-points must be within 20..5000, got {self.chart_points}")
 
@@ -137,7 +155,7 @@ class Dashboard:
         self.cfg = cfg
         self.robot = robot or RobotParams()
         self.state = DashboardState(self.robot)
-        self.wake = asyncio.Event()  #: set to render now rather than at the next tick
+        self.wake = asyncio.Event()  #: set to push the status boxes now, between frames
         self._tasks: set[asyncio.Future[Any]] = set()
         self.on_reply: Callable[[str, CommandReply, Any], None] = lambda cmd, reply, client: None
 
@@ -451,6 +469,10 @@ class Ui:
         self.shown_window = float(dash.cfg.window_s)
         self.next_scene = 0.0
         self.scene_frame = 0
+        self.scene_held_until = 0.0  #: no scene updates before this time (see :meth:`hold_scene`)
+        self.placed: dict[int, tuple[float, float, float]] = {}  #: x, y, theta last sent, by node
+        self.trail_head: tuple[float, float] | None = None  #: newest trail point last sent
+        self.trail_at = 0.0  #: when the trail was last sent
         gui = server.gui
         gui.configure_theme(control_width="large", show_share_button=False, brand_color=(40, 90, 160))
         gui.set_panel_label("wmr-dob")
@@ -524,7 +546,10 @@ class Ui:
     def _build_scene(self) -> None:
         sc = self.server.scene
         sc.set_up_direction("+z")
-        sc.add_grid("/floor", width=4.0, height=4.0, cell_size=0.25, section_size=1.0, plane="xy")
+        # No shadow maps: in a browser without a GPU (software WebGL) they make each 3D render
+        # about 40 % dearer, and a top view of a flat scene shows them as little more than smudges.
+        sc.configure_default_lights(cast_shadow=False)
+        sc.add_grid("/floor", width=4.0, height=4.0, cell_size=0.25, section_size=1.0, plane="xy", shadow_opacity=0.0)
         self.server.initial_camera.position = (0.0, -1.2, 4.2)
         self.server.initial_camera.look_at = (0.0, 0.0, 0.0)
         self.path = sc.add_line_segments("/path", np.zeros((1, 2, 3)), (120, 120, 120), thickness=0.012)
@@ -587,14 +612,21 @@ class Ui:
         def client_of(event: Any) -> Any:
             return getattr(event, "client", None)
 
-        self.estop_btn.on_click(lambda e: d.submit(d.estop(client_of(e))))
-        self.clear_btn.on_click(lambda e: d.submit(d.clear(client_of(e))))
-        self.stop_btn.on_click(lambda e: d.submit(d.stop(client_of(e))))
-        self.start_btn.on_click(lambda e: self._start(client_of(e)))
-        self.gains_btn.on_click(lambda e: d.submit(d.gains(self.gains(), client_of(e))))
-        self.load_btn.on_click(lambda e: self._load(client_of(e)))
-        self.apply_payload.on_click(lambda e: d.submit(d.payload(float(self.payload_in.value), client_of(e))))
-        self.apply_dist.on_click(lambda e: d.submit(d.disturbance(str(self.dist_dd.value), client_of(e))))
+        def command(act: Callable[[Any], None]) -> Callable[[Any], None]:
+            def on_click(event: Any) -> None:
+                self.hold_scene()
+                act(client_of(event))
+
+            return on_click
+
+        self.estop_btn.on_click(command(lambda c: d.submit(d.estop(c))))
+        self.clear_btn.on_click(command(lambda c: d.submit(d.clear(c))))
+        self.stop_btn.on_click(command(lambda c: d.submit(d.stop(c))))
+        self.start_btn.on_click(command(self._start))
+        self.gains_btn.on_click(command(lambda c: d.submit(d.gains(self.gains(), c))))
+        self.load_btn.on_click(command(self._load))
+        self.apply_payload.on_click(command(lambda c: d.submit(d.payload(float(self.payload_in.value), c))))
+        self.apply_dist.on_click(command(lambda c: d.submit(d.disturbance(str(self.dist_dd.value), c))))
         self.traj_dd.on_update(lambda e: self._show_traj())
         self.ctrl_dd.on_update(lambda e: self._show_gains())
         self.upload.on_upload(lambda e: self._uploaded(client_of(e)))
@@ -686,23 +718,29 @@ class Ui:
         with contextlib.suppress(Exception):  # the tab may have closed meanwhile
             client.add_notification(f"{command} refused", reply.error, color="red", auto_close_seconds=10)
 
+    def hold_scene(self) -> None:
+        """From any thread: send no scene update for ``scene_hold_s`` (see the module doc).
+
+        Called when a command button is pressed, so that the tabs have stopped rendering the
+        scene by the time the command's outcome is pushed (:meth:`render_status`).
+        """
+        self.scene_held_until = time.time() + self.dash.cfg.scene_hold_s
+
     # --- rendering (the dashboard's loop) -------------------------------------------------
 
     def render(self, now: float) -> None:
+        """A regular frame: the status, the charts and, when due, the scene."""
         self.frame += 1
         s = self.state
         window = float(self.window.value)
         data = s.charts(now, window, self.dash.cfg.chart_points)
         with self.server.atomic():
+            self.status_html.content = self.status_text(now)
             for key, handle in self.charts.items():
                 if window != self.shown_window:
                     handle.scales = self._scales(window)
                 handle.data = data[key]
             self.shown_window = window
-            if now >= self.next_scene:
-                self.next_scene = max(self.next_scene + 1.0 / self.dash.cfg.scene_hz, now)
-                self._render_scene(now)
-            self.status_html.content = self.status_text(now)
             self.counter_html.content = (
                 f'<div id="wmr-frame" data-frame="{self.frame}" style="font-size:11px;color:#868e96">'
                 f"frame {self.frame}, {len(self.server.get_clients())} client(s), window {window:g} s</div>"
@@ -710,6 +748,20 @@ class Ui:
             if self.frame % 3 == 0:
                 self.health_html.content = self.health_text(now)
             self._render_load()
+            if now >= self.next_scene and now >= self.scene_held_until:
+                self.next_scene = max(self.next_scene + 1.0 / self.dash.cfg.scene_hz, now)
+                self._render_scene(now)
+
+    def render_status(self, now: float) -> None:
+        """Between frames, when something a user waits for happened (a command's reply, a
+        change of the controller's state, a service coming or going, a load-test phase):
+        the status, health and load-test boxes only, sent at once. GUI-only updates are
+        applied by the page as they arrive, without waiting for a 3D render."""
+        with self.server.atomic():
+            self.status_html.content = self.status_text(now)
+            self.health_html.content = self.health_text(now)
+            self._render_load()
+        self.server.flush()
 
     def _render_scene(self, now: float) -> None:
         s = self.state
@@ -721,22 +773,39 @@ class Ui:
             self.path = self.server.scene.add_line_segments("/path", seg, (120, 120, 120), thickness=0.012)
         p = s.latest_pose
         if p is not None and not p.marker_lost:
-            self.robot.position = (p.x, p.y, 0.02)
-            self.robot.wxyz = (math.cos(p.theta / 2), 0.0, 0.0, math.sin(p.theta / 2))
+            self._place(self.robot, p.x, p.y, 0.02, p.theta)
         ref = s.latest_ref
         if ref is not None:
-            self.d_point.position = (ref.x, ref.y, 0.03)
+            self._place(self.d_point, ref.x, ref.y, 0.03)
         tr = s.latest_truth
         fresh = tr is not None and now - tr.stamp < 1.0
         self.truth.visible = fresh
         if tr is not None and fresh:
-            self.truth.position = (tr.x, tr.y, 0.025)
-            self.truth.wxyz = (math.cos(tr.theta / 2), 0.0, 0.0, math.sin(tr.theta / 2))
+            self._place(self.truth, tr.x, tr.y, 0.025, tr.theta)
         self.scene_frame += 1
         if self.scene_frame % 2 == 0:
             xy = s.trail(now, self.dash.cfg.trail_s, self.trail_n)
-            pts = np.column_stack((xy, np.full(xy.shape[0], 0.005)))
-            self.trail.points = np.stack((pts[:-1], pts[1:]), axis=1).astype(np.float32)
+            head = (float(xy[-1, 0]), float(xy[-1, 1]))
+            last = self.trail_head
+            moved = last is None or math.hypot(head[0] - last[0], head[1] - last[1]) >= STILL_M
+            if moved or now - self.trail_at >= TRAIL_STILL_S:
+                self.trail_head, self.trail_at = head, now
+                pts = np.column_stack((xy, np.full(xy.shape[0], 0.005)))
+                self.trail.points = np.stack((pts[:-1], pts[1:]), axis=1).astype(np.float32)
+
+    def _place(self, node: Any, x: float, y: float, z: float, theta: float | None = None) -> None:
+        """Move a scene node, unless it moved less than ``STILL_M`` and turned less than
+        ``STILL_RAD`` since it was last placed (pose noise of a robot standing still is not
+        worth a 3D render in every tab)."""
+        last = self.placed.get(id(node))
+        if last is not None:
+            turned = 0.0 if theta is None else abs(math.remainder(theta - last[2], math.tau))
+            if math.hypot(x - last[0], y - last[1]) < STILL_M and turned < STILL_RAD:
+                return
+        self.placed[id(node)] = (x, y, 0.0 if theta is None else theta)
+        node.position = (x, y, z)
+        if theta is not None:
+            node.wxyz = (math.cos(theta / 2), 0.0, 0.0, math.sin(theta / 2))
 
     def status_text(self, now: float) -> str:
         s = self.state
@@ -875,21 +944,30 @@ async def dashboard(node: Node, cfg: DashboardConfig, ready: Callable[[Ui], None
         if ready is not None:
             ready(ui)
         period = 1.0 / cfg.render_hz
-        next_at = time.monotonic()
+        next_at = time.monotonic()  #: the next regular frame's slot
+        not_before = 0.0  #: and the earliest it may go out, PUSH_GAP_S after a push
         while True:
+            # Only callbacks on this loop set `wake`, never while a render runs: none is lost.
+            woken = dash.wake.is_set()
+            dash.wake.clear()
             try:
-                ui.render(time.time())
+                if woken:  # something a user waits for: shown at once, between frames
+                    ui.render_status(time.time())
+                    # Sent on its own, not in one message with a scene update (which the page
+                    # would apply only with its next 3D render).
+                    not_before = time.monotonic() + PUSH_GAP_S
+                due = max(next_at, min(not_before, next_at + period))  # pushes delay a frame by < 1 period
+                if time.monotonic() >= due:
+                    ui.render(time.time())
+                    next_at += period
+                    if next_at < time.monotonic() - period:  # fell behind (suspended?): do not catch up
+                        next_at = time.monotonic()
+                    due = max(next_at, min(not_before, next_at + period))
             except Exception:
                 log.exception("render failed")
-            next_at += period
-            delay = next_at - time.monotonic()
-            if delay < -period:  # fell behind (suspended?): do not try to catch up
-                next_at, delay = time.monotonic(), 0.0
-            dash.wake.clear()
+                next_at = due = time.monotonic() + period
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(dash.wake.wait(), max(delay, 0.0))
-            if dash.wake.is_set():
-                next_at = time.monotonic()  # rendered early: the next regular frame is a period later
+                await asyncio.wait_for(dash.wake.wait(), max(due - time.monotonic(), 0.0))
     finally:
         await asyncio.to_thread(server.stop)
 
@@ -917,6 +995,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--scene-hz", type=float, default=d.scene_hz, help="3D scene updates per second (default %(default)s)"
     )
+    p.add_argument(
+        "--scene-hold",
+        type=float,
+        default=d.scene_hold_s,
+        help="seconds without scene updates after a command button is pressed, so that its outcome "
+        "shows at once in a browser without a GPU (default %(default)s)",
+    )
     p.add_argument("--window", type=float, default=d.window_s, help="initial chart window, s (default %(default)s)")
     p.add_argument(
         "--chart-points", type=int, default=d.chart_points, help="points per chart series (default %(default)s)"
@@ -936,6 +1021,7 @@ def main(argv: list[str] | None = None) -> int:
         port=a.port,
         render_hz=a.render_hz,
         scene_hz=a.scene_hz,
+        scene_hold_s=a.scene_hold,
         window_s=a.window,
         chart_points=a.chart_points,
         runs_dir=Path(a.runs_dir),

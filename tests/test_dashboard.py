@@ -177,6 +177,56 @@ def test_gain_fields_are_the_laws_numbers() -> None:
     assert "r" not in gain_fields("kanayama") and gain_fields("kanayama")
 
 
+# --- the page's updates, without a browser ----------------------------------------------------
+
+
+def test_scene_skips_still_nodes_and_holds_after_a_command(tmp_path: Any) -> None:
+    """A node that barely moved is not sent again; a pressed command button holds scene
+    updates for ``scene_hold_s``; a reply is pushed to the status box without a frame."""
+    import types
+
+    import viser
+
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    try:
+        node: Any = types.SimpleNamespace(rejected={}, robot="scene")
+        dash = Dashboard(node, DashboardConfig(runs_dir=tmp_path, scene_hz=4.0, scene_hold_s=0.5))
+        ui = Ui(server, dash)
+        s, t = dash.state, time.time() - 10.0  # frames in the past, then the hold from now
+
+        def frame_with_pose(at: float, x: float, theta: float = 0.1) -> None:
+            s.on_pose(Pose(stamp=at, x=x, y=0.2, theta=theta))
+            ui.render(at)
+
+        frame_with_pose(t, 0.5)
+        assert tuple(ui.robot.position) == pytest.approx((0.5, 0.2, 0.02))
+        frame_with_pose(t + 1, 0.5005)  # pose noise: not worth a 3D render
+        assert tuple(ui.robot.position) == pytest.approx((0.5, 0.2, 0.02))
+        frame_with_pose(t + 2, 0.5005, theta=0.2)  # but a turn is
+        assert ui.robot.wxyz[3] == pytest.approx(math.sin(0.1))
+        frame_with_pose(t + 3, 0.52)
+        assert ui.robot.position[0] == pytest.approx(0.52)
+
+        frame = ui.frame
+        ui.hold_scene()  # what a command button does first
+        held = ui.scene_held_until
+        assert held >= time.time() + 0.4
+        frame_with_pose(held - 0.1, 0.7)
+        assert ui.robot.position[0] == pytest.approx(0.52), "no scene update while held"
+        frame_with_pose(held + 0.01, 0.7)
+        assert ui.robot.position[0] == pytest.approx(0.7), "and the scene catches up after"
+        assert ui.frame == frame + 2
+
+        s.on_status(ControllerStatus(stamp=held, state="estop", reason="e-stop from the dashboard"))
+        dash.refuse("controller/start", "emergency stop is active")
+        ui.render_status(held + 0.02)
+        assert ui.frame == frame + 2, "a push is not a frame"
+        assert 'data-state="estop"' in ui.status_html.content
+        assert "emergency stop is active" in ui.status_html.content
+    finally:
+        server.stop()
+
+
 # --- wiring against a real router -------------------------------------------------------------
 
 ROBOT = "dashwire"

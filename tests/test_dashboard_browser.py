@@ -5,14 +5,18 @@ loopback zenoh router.
 One test walks the main path (two tabs open, so the shared state is checked too): choose the
 eight, start, see the robot move and the error chart update, e-stop (the wheels go to zero
 on the wire and on the page), a refused command shows its error, then a one-loop load test
-whose per-loop summary is read from the page and whose report downloads. Timing figures are
-measured in ``bench/bench_dashboard.py``, not asserted here.
+whose per-loop summary is read from the page and whose report downloads. Another checks that
+a command's outcome reaches every tab's status box as soon as it is known, without waiting
+for the next regular frame. Timing figures are measured in ``bench/bench_dashboard.py``, not
+asserted here.
 
 Set ``WMR_UPDATE_SCREENSHOT=1`` to also copy the screenshot to ``docs/images/dashboard.png``.
 """
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import os
 import subprocess
 import sys
@@ -27,27 +31,18 @@ import pytest
 import zenoh
 from conftest import free_port, service_alive, stop_process, wait_until
 
+from dashboard.chromium import CHROMIUM, have_chromium, launch_chromium
 from wmr import keys
 from wmr.messages import WheelCommand, decode
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 ROBOT = "dashtest"
 REPO = Path(__file__).resolve().parents[1]
 
 playwright_sync = pytest.importorskip("playwright.sync_api")
 pytestmark = [
-    pytest.mark.xdist_group("processes"),
+    pytest.mark.realtime,  # wall-clock sensitive: `make test` runs these alone
     pytest.mark.slow,
-    pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no Chromium at {CHROMIUM}"),
+    pytest.mark.skipif(not have_chromium(), reason=f"no Chromium at {CHROMIUM}"),
 ]
 
 
@@ -80,10 +75,13 @@ class CmdTap:
             return [m for (ta, m) in self.items if ta >= t]
 
 
-@pytest.fixture
-def dashboard_stack(zenoh_router: str, zenoh_client: zenoh.Session, tmp_path: Path) -> Iterator[dict[str, Any]]:
+@contextlib.contextmanager
+def running_stack(
+    router: str, session: zenoh.Session, tmp_path: Path, dashboard_args: tuple[str, ...] = ()
+) -> Iterator[dict[str, Any]]:
+    """``wmr simulator``, ``wmr controller`` and ``wmr dashboard DASHBOARD_ARGS``, all alive."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "XDG_STATE_HOME": str(tmp_path / "state")}
-    common = ["--robot", ROBOT, "--connect", zenoh_router]
+    common = ["--robot", ROBOT, "--connect", router]
     port = free_port()
     procs = {
         "simulator": spawn(["wmr", "simulator", *common, "--disturbance", "realistic"], tmp_path / "sim.log", env),
@@ -93,18 +91,32 @@ def dashboard_stack(zenoh_router: str, zenoh_client: zenoh.Session, tmp_path: Pa
             env,
         ),
         "dashboard": spawn(
-            ["dashboard", *common, "--port", str(port), "--runs-dir", str(tmp_path / "runs")],
+            ["dashboard", *common, "--port", str(port), "--runs-dir", str(tmp_path / "runs"), *dashboard_args],
             tmp_path / "dashboard.log",
             env,
         ),
     }
     try:
         for name in procs:
-            wait_until(lambda n=name: service_alive(zenoh_client, ROBOT, n), 30, f"{name} alive")
-        yield {"url": f"http://127.0.0.1:{port}/", "session": zenoh_client, "dir": tmp_path, "procs": procs}
+            wait_until(functools.partial(service_alive, session, ROBOT, name), 30, f"{name} alive")
+        yield {"url": f"http://127.0.0.1:{port}/", "session": session, "dir": tmp_path, "procs": procs}
     finally:
         for p in procs.values():
             stop_process(p)
+
+
+@pytest.fixture
+def dashboard_stack(zenoh_router: str, zenoh_client: zenoh.Session, tmp_path: Path) -> Iterator[dict[str, Any]]:
+    with running_stack(zenoh_router, zenoh_client, tmp_path) as stack:
+        yield stack
+
+
+@pytest.fixture
+def slow_frames_stack(zenoh_router: str, zenoh_client: zenoh.Session, tmp_path: Path) -> Iterator[dict[str, Any]]:
+    """The stack with the dashboard's regular frames (charts, status) at 1 Hz and the scene at
+    0.5 Hz, so that an update between frames is told apart from one by a frame."""
+    with running_stack(zenoh_router, zenoh_client, tmp_path, ("--render-hz", "1", "--scene-hz", "0.5")) as stack:
+        yield stack
 
 
 def pick(page: Any, option: str) -> None:
@@ -140,7 +152,7 @@ def test_dashboard_drives_the_stack_from_the_browser(dashboard_stack: dict[str, 
     tmp_path: Path = dashboard_stack["dir"]
     tap = CmdTap(dashboard_stack["session"])
     with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+        browser = launch_chromium(pw)
         try:
             ctx = browser.new_context(viewport={"width": 1280, "height": 800}, accept_downloads=True)
             page, other = ctx.new_page(), ctx.new_page()
@@ -236,3 +248,64 @@ def test_dashboard_drives_the_stack_from_the_browser(dashboard_stack: dict[str, 
         finally:
             browser.close()
         tap.sub.undeclare()
+
+
+#: Records, in the page, every state of the status box as (controller state, regular frame
+#: number), in the order the page showed them: a MutationObserver sees each DOM commit.
+STATUS_LOG_JS = """() => {
+  window.__statusLog = [];
+  const note = () => {
+    const e = document.querySelector('#wmr-status');
+    if (!e) return;
+    const log = window.__statusLog, last = log[log.length - 1];
+    const rec = {state: e.dataset.state, frame: Number(e.dataset.frame), reply: e.dataset.replyCmd};
+    if (!last || last.state !== rec.state || last.frame !== rec.frame || last.reply !== rec.reply) log.push(rec);
+  };
+  const all = {subtree: true, childList: true, attributes: true, characterData: true};
+  new MutationObserver(note).observe(document.body, all);
+  note();
+}"""
+
+
+def shows(page: Any, state: str, reply_cmd: str | None = None) -> bool:
+    """Whether the page's status box shows ``state`` (and the reply to ``reply_cmd``)."""
+    st = status(page)
+    return st.get("state") == state and (reply_cmd is None or st.get("replyCmd") == reply_cmd)
+
+
+def test_a_commands_outcome_shows_in_every_tab_before_the_next_frame(slow_frames_stack: dict[str, Any]) -> None:
+    """E-stop, clear and start from one tab: each new state appears in both tabs' status box
+    between two regular frames (the frame number it carries is the one shown before it), that
+    is, pushed when the reply or the controller's new state arrives, not left for the next
+    frame (a second away here) or scene update."""
+    sync_playwright = playwright_sync.sync_playwright
+    with sync_playwright() as pw:
+        browser = launch_chromium(pw)
+        try:
+            pages = []
+            for _ in range(2):
+                ctx = browser.new_context(viewport={"width": 1280, "height": 800})
+                pg = ctx.new_page()
+                pg.goto(slow_frames_stack["url"])
+                pg.wait_for_selector("#wmr-status", timeout=30_000)
+                pages.append(pg)
+            page = pages[0]
+            for pg in pages:
+                wait_until(functools.partial(shows, pg, "idle"), 10, "idle on the page")
+                pg.evaluate(STATUS_LOG_JS)
+            for label, want, cmd in (
+                ("E-STOP", "estop", "controller/estop"),
+                ("Clear e-stop", "idle", "controller/clear"),
+                ("Start", "running", "controller/start"),
+            ):
+                marks = [pg.evaluate("() => window.__statusLog.length") for pg in pages]
+                page.get_by_role("button", name=label, exact=True).click(force=True)
+                for pg, mark in zip(pages, marks, strict=True):
+                    wait_until(functools.partial(shows, pg, want, cmd), 10, f"{want} after {cmd} on the page")
+                    log: list[dict[str, Any]] = pg.evaluate("() => window.__statusLog")
+                    new = log[mark:]
+                    first = next(i for i, r in enumerate(new) if r["state"] == want)
+                    before = log[mark + first - 1]
+                    assert new[first]["frame"] == before["frame"], (label, log[mark - 1 :])
+        finally:
+            browser.close()
