@@ -810,7 +810,12 @@ class Ui:
     def status_text(self, now: float) -> str:
         s = self.state
         st = s.latest_status
-        state = st.state if st is not None and now - st.stamp < 2.0 else ("no controller" if st is None else "silent")
+        if st is None:
+            state = "no controller"
+        elif now - st.stamp < 2.0:
+            state = s.controller_state(now) or st.state
+        else:
+            state = "silent"
         colour = STATE_COLOURS.get(state, "#495057")
         reason = html.escape(st.reason) if st is not None else "no status heard"
         p = s.latest_pose

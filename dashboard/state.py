@@ -238,6 +238,10 @@ class LoadTest:
         return self.phase in ("preparing", "running", "finishing")
 
 
+#: s a command's reply stands for the controller's state until a newer status arrives
+REPLY_STATE_S = 1.0
+
+
 @dataclass
 class Reply:
     command: str
@@ -396,6 +400,20 @@ class DashboardState:
     @property
     def last_reply(self) -> Reply | None:
         return self.replies[-1] if self.replies else None
+
+    def controller_state(self, now: float) -> str | None:
+        """The controller's state as the page should show it: the newest status's, unless a
+        command's reply (which names the state it left the controller in) is newer, for up
+        to a second, so the page shows a click's outcome before the next status arrives."""
+        st = self.latest_status
+        for r in reversed(self.replies):
+            if not r.command.startswith("controller/"):
+                continue
+            state = r.detail.get("state") if r.ok else None
+            if isinstance(state, str) and now - r.at < REPLY_STATE_S and (st is None or st.stamp < r.at):
+                return state
+            break
+        return st.state if st is not None else None
 
     @property
     def simulated(self) -> bool:

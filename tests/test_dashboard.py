@@ -331,3 +331,20 @@ def decode_start(payload: bytes) -> dict[str, Any]:
 
     req = decode(StartRequest, payload)
     return {"trajectory": req.trajectory, "trajectory_params": req.trajectory_params}
+
+
+def test_a_replys_state_shows_until_a_newer_status_arrives() -> None:
+    from dashboard.state import REPLY_STATE_S, DashboardState
+    from wmr.messages import CommandReply, ControllerStatus
+
+    s = DashboardState()
+    s.on_status(ControllerStatus(stamp=100.0, seq=1, state="idle"))
+    assert s.controller_state(100.1) == "idle"
+    s.note_reply("controller/start", CommandReply(ok=True, detail={"state": "running"}), now=100.2)
+    assert s.controller_state(100.3) == "running"  # before the controller's next status
+    s.note_reply("sim/reset", CommandReply(ok=True, detail={}), now=100.25)  # not the controller's
+    assert s.controller_state(100.3) == "running"
+    assert s.controller_state(100.2 + REPLY_STATE_S + 0.1) == "idle"  # a reply stands in briefly only
+    s.on_status(ControllerStatus(stamp=100.4, seq=2, state="running"))
+    s.note_reply("controller/start", CommandReply(ok=False, error="no"), now=100.5)
+    assert s.controller_state(100.6) == "running"  # a refused command changes nothing

@@ -349,8 +349,15 @@ def test_full_serial_path_tracks_estops_and_survives_an_unplug(
         asked = time.time()
         assert ask("controller/estop", Empty()).ok
         _, cmd = tap.wait("wheels/cmd", lambda c: c.reason == "estop", asked, 3, "estop command")
-        _, ws = tap.wait("wheels/state", lambda s: s.command_source == "estop", asked, 3, "estop at the wheels")
-        assert ws.voltage_right == 0.0 and ws.voltage_left == 0.0
+        # The bridge marks its states "estop" as soon as it forwards the stop; the motors are off
+        # once the MCU's feedback says so (zero voltage), one serial round trip later.
+        _, ws = tap.wait(
+            "wheels/state",
+            lambda s: s.command_source == "estop" and s.voltage_right == 0.0 and s.voltage_left == 0.0,
+            asked,
+            3,
+            "estop at the wheels, motors off",
+        )
         latency = ws.stamp - cmd.stamp
         print(f"e-stop: command -> wheels {1000 * latency:.1f} ms, query -> wheels {1000 * (ws.stamp - asked):.1f} ms")
         # The figure (a few ms, within one 20 ms command period) is what the print above shows;

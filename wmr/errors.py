@@ -12,11 +12,9 @@ class ConfigError(ValueError):
 def require_finite(name: str, value: object) -> float:
     """Return ``value`` as a float, or raise ConfigError naming ``name`` if it is not finite.
 
-    Only numbers count: text such as ``"3"`` (a quoted TOML value) and booleans are refused,
-    so a typo in a file is named instead of being taken for a number or failing later.
+    Text that reads as a number (a flag, an environment variable) counts; see
+    :func:`require_number` where only a real number may do.
     """
-    if isinstance(value, (str, bytes, bool)):
-        raise ConfigError(f"{name} must be a number, got {value!r}")
     try:
         f = float(value)  # type: ignore[arg-type]
     except (TypeError, ValueError):
@@ -24,6 +22,14 @@ def require_finite(name: str, value: object) -> float:
     if not math.isfinite(f):
         raise ConfigError(f"{name} must be finite, got {value!r}")
     return f
+
+
+def require_number(name: str, value: object) -> float:
+    """Like :func:`require_finite`, but text (a quoted TOML value) and booleans are refused too,
+    so a typo in a file is named instead of being taken for a number."""
+    if isinstance(value, (str, bytes, bool)):
+        raise ConfigError(f"{name} must be a number, got {value!r}")
+    return require_finite(name, value)
 
 
 def require_positive(name: str, value: object) -> float:

@@ -17,7 +17,7 @@ import numpy as np
 
 from wmr.controllers import Controller, make_controller
 from wmr.disturbances import DisturbanceProfile, load_profile
-from wmr.errors import ConfigError, require_finite, require_non_negative, require_positive
+from wmr.errors import ConfigError, require_non_negative, require_number, require_positive
 from wmr.model import (
     advance,
     body_velocity,
@@ -87,9 +87,9 @@ class ExperimentConfig:
             object.__setattr__(self, name, value)
 
         for name in ("duration", "control_hz", "physics_hz"):
-            put(name, require_positive(name, getattr(self, name)))
+            put(name, require_positive(name, require_number(name, getattr(self, name))))
         for name in ("load_kg", "settle_s", "pose_noise_m", "pose_noise_rad", "pose_latency_s"):
-            put(name, require_non_negative(name, getattr(self, name)))
+            put(name, require_non_negative(name, require_number(name, getattr(self, name))))
         for name in ("trajectory", "controller", "disturbance"):
             if not isinstance(getattr(self, name), str) or not getattr(self, name):
                 raise ConfigError(f"{name} must be a name, got {getattr(self, name)!r}")
@@ -114,7 +114,7 @@ class ExperimentConfig:
         offset = self.initial_offset
         if not isinstance(offset, (tuple, list)) or len(offset) != 3:
             raise ConfigError(f"initial_offset must be [along, left, heading] (m, m, rad), got {offset!r}")
-        put("initial_offset", tuple(require_finite(f"initial_offset[{i}]", v) for i, v in enumerate(offset)))
+        put("initial_offset", tuple(require_number(f"initial_offset[{i}]", v) for i, v in enumerate(offset)))
 
 
 @dataclass
