@@ -14,11 +14,11 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
-# The simulated stack (zenoh router, simulator, controller) until Ctrl-C.
+# The simulated stack (router, simulator, camera, vision, motor bridge, controller, dashboard) until Ctrl-C.
 run: $(STAMP)
 	$(BIN)/wmr up
 
-# The paper's simulation campaign, offline (about a minute).
+# The paper's simulation campaign and load experiments, offline (under two minutes).
 paper: $(STAMP)
 	$(BIN)/wmr campaign run experiments/paper.toml --out runs/paper --force
 
@@ -32,6 +32,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/bench_live.py
 	$(BIN)/python bench/bench_serial.py
 	$(BIN)/python bench/bench_vision.py
+	$(BIN)/python bench/bench_dashboard.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

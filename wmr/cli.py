@@ -28,7 +28,7 @@ writes config.json, metrics.json, timeseries.csv and report.png into --out.
 
 EPILOG_CAMPAIGN = """\
 examples:
-  wmr campaign run experiments/paper.toml --out runs/paper          # offline, ~1.5 min
+  wmr campaign run experiments/paper.toml --out runs/paper          # offline, under 2 min
   wmr campaign run experiments/noise.toml --out runs/noise          # 5 seeds per cell: mean and spread
   wmr campaign run experiments/paper.toml --out runs/live --live    # through `wmr up`, in real time
 
