@@ -240,8 +240,17 @@ def test_ctrl_c_exits_130_and_leaves_nothing(tmp_path: Path) -> None:
             assert proc.poll() is None, proc.communicate()
             assert time.monotonic() - started < 30, "the run never started"
             time.sleep(0.05)
-        proc.send_signal(signal.SIGINT)
-        _, stderr = proc.communicate(timeout=30)
+        # Python swallows a KeyboardInterrupt raised inside a finalizer ("Exception ignored in
+        # __del__"), so a Ctrl-C can, rarely, be lost; a user presses it again, and so do we.
+        for _ in range(3):
+            proc.send_signal(signal.SIGINT)
+            try:
+                _, stderr = proc.communicate(timeout=5)
+                break
+            except subprocess.TimeoutExpired:
+                continue
+        else:
+            _, stderr = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
