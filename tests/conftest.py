@@ -6,7 +6,7 @@ import json
 import signal
 import subprocess
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -156,3 +156,66 @@ def wait_until(cond: Callable[[], Any], timeout: float, what: str) -> None:
             return
         time.sleep(0.05)
     raise AssertionError(f"timed out waiting for {what}")
+
+
+class Tap:
+    """Every valid message of some keys of a robot, with its arrival time (thread-safe).
+
+    ``kinds`` maps key suffixes to message types; ``clock`` stamps the arrivals
+    (``time.time`` to compare with message stamps, ``time.monotonic`` for intervals).
+    """
+
+    def __init__(self, session: Any, robot: str, kinds: Mapping[str, type], clock: Callable[[], float]) -> None:
+        import threading
+
+        import msgspec
+
+        from wmr import keys
+        from wmr.messages import decode
+
+        self.lock = threading.Lock()
+        self.clock = clock
+        self.items: dict[str, list[tuple[float, Any]]] = {suffix: [] for suffix in kinds}
+
+        def subscribe(suffix: str, kind: type) -> Any:
+            bucket = self.items[suffix]
+
+            def on(sample: Any) -> None:  # zenoh's thread
+                try:
+                    msg: Any = decode(kind, sample.payload.to_bytes())
+                except (msgspec.DecodeError, msgspec.ValidationError):
+                    return
+                with self.lock:
+                    bucket.append((clock(), msg))
+
+            return session.declare_subscriber(keys.key(robot, suffix), on)
+
+        self.subs = [subscribe(suffix, kind) for suffix, kind in kinds.items()]
+
+    def since(self, suffix: str, t: float) -> list[tuple[float, Any]]:
+        """(arrival, message) of ``suffix`` that arrived at or after ``t``."""
+        with self.lock:
+            return [(ta, m) for ta, m in self.items[suffix] if ta >= t]
+
+    def messages(self, suffix: str, t: float) -> list[Any]:
+        """The messages of ``suffix`` that arrived at or after ``t``."""
+        return [m for _, m in self.since(suffix, t)]
+
+    def wait(
+        self, suffix: str, pred: Callable[[Any], Any], after: float, timeout: float, what: str
+    ) -> tuple[float, Any]:
+        """The first (arrival, message) after ``after`` for which ``pred`` holds; AssertionError
+        naming ``what`` after ``timeout`` s."""
+        import time
+
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for ta, m in self.since(suffix, after):
+                if pred(m):
+                    return ta, m
+            time.sleep(0.01)
+        raise AssertionError(f"timed out waiting for {what}")
+
+    def close(self) -> None:
+        for sub in self.subs:
+            sub.undeclare()

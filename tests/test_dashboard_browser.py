@@ -20,20 +20,17 @@ import functools
 import os
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import msgspec
 import pytest
 import zenoh
-from conftest import free_port, service_alive, stop_process, wait_until
+from conftest import Tap, free_port, service_alive, stop_process, wait_until
 
 from dashboard.chromium import CHROMIUM, have_chromium, launch_chromium
-from wmr import keys
-from wmr.messages import WheelCommand, decode
+from wmr.messages import WheelCommand
 
 ROBOT = "dashtest"
 REPO = Path(__file__).resolve().parents[1]
@@ -51,28 +48,6 @@ def spawn(args: list[str], log: Path, env: dict[str, str]) -> subprocess.Popen[b
         return subprocess.Popen(
             [sys.executable, "-m", *args], stdout=out, stderr=out, stdin=subprocess.DEVNULL, env=env, cwd=REPO
         )
-
-
-class CmdTap:
-    """Every wheels/cmd on the wire with its arrival time."""
-
-    def __init__(self, session: zenoh.Session) -> None:
-        self.lock = threading.Lock()
-        self.items: list[tuple[float, WheelCommand]] = []
-
-        def on(sample: zenoh.Sample) -> None:
-            try:
-                msg = decode(WheelCommand, sample.payload.to_bytes())
-            except (msgspec.DecodeError, msgspec.ValidationError):
-                return
-            with self.lock:
-                self.items.append((time.monotonic(), msg))
-
-        self.sub = session.declare_subscriber(keys.key(ROBOT, "wheels/cmd"), on)
-
-    def since(self, t: float) -> list[WheelCommand]:
-        with self.lock:
-            return [m for (ta, m) in self.items if ta >= t]
 
 
 @contextlib.contextmanager
@@ -150,7 +125,7 @@ ERROR_CHART_JS = """() => {
 def test_dashboard_drives_the_stack_from_the_browser(dashboard_stack: dict[str, Any]) -> None:
     sync_playwright = playwright_sync.sync_playwright
     tmp_path: Path = dashboard_stack["dir"]
-    tap = CmdTap(dashboard_stack["session"])
+    tap = Tap(dashboard_stack["session"], ROBOT, {"wheels/cmd": WheelCommand}, time.monotonic)
     with sync_playwright() as pw:
         browser = launch_chromium(pw)
         try:
@@ -198,10 +173,10 @@ def test_dashboard_drives_the_stack_from_the_browser(dashboard_stack: dict[str, 
             clicked = time.monotonic()
             page.get_by_role("button", name="E-STOP", exact=True).click(force=True)
             wait_until(lambda: status(page).get("state") == "estop", 3, "estop on the page")
-            wait_until(lambda: len(tap.since(clicked)) > 3, 3, "commands after the e-stop")
+            wait_until(lambda: len(tap.messages("wheels/cmd", clicked)) > 3, 3, "commands after the e-stop")
             wait_until(lambda: status(page).get("cmdReason") == "estop", 3, "estop command on the page")
             assert float(status(page)["cmdRight"]) == 0.0 and float(status(page)["cmdLeft"]) == 0.0
-            after = tap.since(clicked)
+            after = tap.messages("wheels/cmd", clicked)
             first = next(i for i, c in enumerate(after) if c.reason == "estop")
             assert all(c.right == 0.0 and c.left == 0.0 and c.reason == "estop" for c in after[first:]), after[first:]
             assert status(other)["state"] == "estop"
@@ -247,7 +222,7 @@ def test_dashboard_drives_the_stack_from_the_browser(dashboard_stack: dict[str, 
             }
         finally:
             browser.close()
-        tap.sub.undeclare()
+        tap.close()
 
 
 #: Records, in the page, every state of the status box as (controller state, regular frame

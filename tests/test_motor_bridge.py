@@ -7,15 +7,13 @@ import math
 import os
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
-import msgspec
 import pytest
 import zenoh
+from conftest import Tap
 
 from services.motor_bridge.emulator import McuConfig, McuEmulator, PtyPort
 from services.motor_bridge.link import SerialLink
@@ -30,7 +28,6 @@ from wmr.messages import (
     UnplugSerial,
     WheelCommand,
     WheelState,
-    decode,
     encode,
 )
 
@@ -228,47 +225,16 @@ def stop(proc: subprocess.Popen[bytes]) -> None:
             proc.wait()
 
 
-class Tap:
-    def __init__(self, session: zenoh.Session, robot: str = ROBOT) -> None:
-        self.lock = threading.Lock()
-        self.items: dict[str, list[tuple[float, Any]]] = {}
-        self.subs = [
-            self._sub(session, robot, s, t)
-            for s, t in (("wheels/state", WheelState), ("bridge/health", BridgeHealth), ("wheels/cmd", WheelCommand),
-                         ("controller/status", ControllerStatus))
-        ]  # fmt: skip
-
-    def _sub(self, session: zenoh.Session, robot: str, suffix: str, kind: type) -> Any:
-        bucket = self.items.setdefault(suffix, [])
-
-        def on(sample: zenoh.Sample) -> None:
-            try:
-                msg = decode(kind, sample.payload.to_bytes())
-            except (msgspec.DecodeError, msgspec.ValidationError):
-                return
-            with self.lock:
-                bucket.append((time.time(), msg))
-
-        return session.declare_subscriber(keys.key(robot, suffix), on)
-
-    def since(self, suffix: str, t: float) -> list[tuple[float, Any]]:
-        with self.lock:
-            return [(ta, m) for ta, m in self.items[suffix] if ta >= t]
-
-    def wait(self, suffix: str, pred: Any, after: float, timeout: float, what: str) -> tuple[float, Any]:
-        end = time.time() + timeout
-        while time.time() < end:
-            for ta, m in self.since(suffix, after):
-                if pred(m):
-                    return ta, m
-            time.sleep(0.01)
-        raise AssertionError(f"timed out waiting for {what}")
+def tap_of(session: zenoh.Session) -> Tap:
+    kinds = {"wheels/state": WheelState, "bridge/health": BridgeHealth, "wheels/cmd": WheelCommand,
+             "controller/status": ControllerStatus}  # fmt: skip
+    return Tap(session, ROBOT, kinds, time.time)
 
 
 def test_bridge_limits_times_out_watches_the_controller_and_reports_health(
     zenoh_router: str, zenoh_client: zenoh.Session, emulator: Emulator, tmp_path: Path
 ) -> None:
-    tap = Tap(zenoh_client)
+    tap = tap_of(zenoh_client)
     bridge = spawn(["motor_bridge", "--robot", ROBOT, "--connect", zenoh_router, "--port", str(emulator.link)],
                    tmp_path / "bridge.log")  # fmt: skip
     token = zenoh_client.liveliness().declare_token(keys.alive_key(ROBOT, "controller"))
@@ -331,7 +297,7 @@ def test_full_serial_path_tracks_estops_and_survives_an_unplug(
         spawn(["motor_bridge", *common, "--port", str(link)], tmp_path / "bridge.log"),
         spawn(["controller", *common, "--state-file", str(tmp_path / "ctl.json")], tmp_path / "controller.log"),
     ]  # fmt: skip
-    tap = Tap(zenoh_client)
+    tap = tap_of(zenoh_client)
     ask = lambda suffix, req, timeout=5.0: query_sync(zenoh_client, keys.key(ROBOT, suffix), req, timeout=timeout)  # noqa: E731
     try:
         t0 = time.time()

@@ -9,20 +9,18 @@ import signal
 import statistics
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import msgspec
 import pytest
 import zenoh
-from conftest import free_port, service_alive, stop_process, wait_until
+from conftest import Tap, free_port, service_alive, stop_process, wait_until
 
 from services.runtime import ZenohSettings, query_sync, zenoh_config
 from wmr import keys
-from wmr.messages import ControllerStatus, StartRequest, WheelCommand, WheelState, decode
+from wmr.messages import ControllerStatus, StartRequest, WheelCommand, WheelState
 
 ROBOT = "stack"
 # Wall-clock sensitive: `make test` runs these alone, after the parallel part.
@@ -40,34 +38,9 @@ def spawn(*args: str, log: Path) -> subprocess.Popen[bytes]:
         )
 
 
-class Tap:
-    """Keeps the newest messages of a few keys, with their arrival times."""
-
-    def __init__(self, session: zenoh.Session) -> None:
-        self.lock = threading.Lock()
-        self.states: list[tuple[float, WheelState]] = []
-        self.cmds: list[tuple[float, WheelCommand]] = []
-        self.status: list[tuple[float, ControllerStatus]] = []
-        self.subs = [
-            self._sub(session, "wheels/state", WheelState, self.states),
-            self._sub(session, "wheels/cmd", WheelCommand, self.cmds),
-            self._sub(session, "controller/status", ControllerStatus, self.status),
-        ]
-
-    def _sub(self, session: zenoh.Session, suffix: str, kind: type, bucket: list[Any]) -> Any:
-        def on(sample: zenoh.Sample) -> None:
-            try:
-                msg = decode(kind, sample.payload.to_bytes())
-            except (msgspec.DecodeError, msgspec.ValidationError):
-                return
-            with self.lock:
-                bucket.append((time.monotonic(), msg))
-
-        return session.declare_subscriber(keys.key(ROBOT, suffix), on)
-
-    def since(self, bucket: list[Any], t: float) -> list[Any]:
-        with self.lock:
-            return [m for (ta, m) in bucket if ta >= t]
+def tap_of(session: zenoh.Session) -> Tap:
+    kinds = {"wheels/state": WheelState, "wheels/cmd": WheelCommand, "controller/status": ControllerStatus}
+    return Tap(session, ROBOT, kinds, time.monotonic)
 
 
 @pytest.fixture
@@ -98,10 +71,10 @@ def start_run(session: zenoh.Session) -> float:
 
 def test_kill_controller_zeroes_wheels_and_restart_resumes_without_jump(stack: dict[str, Any]) -> None:
     session = stack["session"]
-    tap = Tap(session)
+    tap = tap_of(session)
     t0 = start_run(session)
     time.sleep(3.0)
-    running = tap.since(tap.cmds, time.monotonic() - 0.5)
+    running = tap.messages("wheels/cmd", time.monotonic() - 0.5)
     assert running and all(c.reason in ("track", "ramp") for c in running)
     assert any(abs(c.right) > 0.5 for c in running), "the robot should be driving"
 
@@ -112,12 +85,14 @@ def test_kill_controller_zeroes_wheels_and_restart_resumes_without_jump(stack: d
     def zeroed() -> bool:
         return any(
             s.setpoint_right == 0.0 and s.setpoint_left == 0.0 and s.command_source == "timeout"
-            for s in tap.since(tap.states, killed)
+            for s in tap.messages("wheels/state", killed)
         )
 
     wait_until(zeroed, 2.0, "wheels zeroed after kill -9")
     first_zero = min(
-        ta for (ta, s) in tap.states if ta >= killed and s.setpoint_right == 0.0 and s.command_source == "timeout"
+        ta
+        for (ta, s) in tap.items["wheels/state"]
+        if ta >= killed and s.setpoint_right == 0.0 and s.command_source == "timeout"
     )
     assert first_zero - killed < 0.3, f"wheels zeroed {1000 * (first_zero - killed):.0f} ms after kill -9"
 
@@ -135,12 +110,12 @@ def test_kill_controller_zeroes_wheels_and_restart_resumes_without_jump(stack: d
     time.sleep(1.0)
     restarted = time.monotonic()
     stack["start"]("controller")
-    wait_until(lambda: len(tap.since(tap.cmds, restarted)) > 40, 10, "commands after restart")
-    after = [c for c in tap.since(tap.cmds, restarted) if c.reason in ("track", "ramp")]
+    wait_until(lambda: len(tap.messages("wheels/cmd", restarted)) > 40, 10, "commands after restart")
+    after = [c for c in tap.messages("wheels/cmd", restarted) if c.reason in ("track", "ramp")]
     assert after, "tracking should resume"
-    st = [s for s in tap.since(tap.status, restarted) if s.state == "running"]
+    st = [s for s in tap.messages("controller/status", restarted) if s.state == "running"]
     assert st and abs((st[-1].pose_stamp - st[-1].t_run) - t0) < 1e-3, "resumed with the same t0"
-    wheels = tap.since(tap.states, restarted - 0.2)
+    wheels = tap.messages("wheels/state", restarted - 0.2)
     assert wheels
     measured = max(abs(wheels[0].right), abs(wheels[0].left))
     assert max(abs(after[0].right), abs(after[0].left)) < measured + 0.3, "first command must start near the wheels"
@@ -158,7 +133,7 @@ def test_kill_controller_zeroes_wheels_and_restart_resumes_without_jump(stack: d
 
 def test_kill_simulator_trips_the_deadman(stack: dict[str, Any]) -> None:
     session = stack["session"]
-    tap = Tap(session)
+    tap = tap_of(session)
     start_run(session)
     time.sleep(1.5)
     killed = time.monotonic()
@@ -166,14 +141,16 @@ def test_kill_simulator_trips_the_deadman(stack: dict[str, Any]) -> None:
     stack["procs"]["simulator"].wait()
 
     def deadman() -> bool:
-        return any(c.reason == "deadman" and c.right == 0.0 and c.left == 0.0 for c in tap.since(tap.cmds, killed))
+        return any(
+            c.reason == "deadman" and c.right == 0.0 and c.left == 0.0 for c in tap.messages("wheels/cmd", killed)
+        )
 
     wait_until(deadman, 2.0, "deadman zero command")
-    first = min(ta for (ta, c) in tap.cmds if ta >= killed and c.reason == "deadman")
+    first = min(ta for (ta, c) in tap.since("wheels/cmd", killed) if c.reason == "deadman")
     # deadman_s (200 ms) after the last pose, which is at most one camera period before the kill.
     assert first - killed < 0.2 + 0.1, f"deadman after {1000 * (first - killed):.0f} ms"
     wait_until(
-        lambda: any(s.state == "deadman" and "pose" in s.reason for s in tap.since(tap.status, killed)),
+        lambda: any(s.state == "deadman" and "pose" in s.reason for s in tap.messages("controller/status", killed)),
         2.0,
         "status saying deadman: no pose",
     )
