@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import bisect
+import json
 import math
 import sys
 import threading
@@ -26,7 +27,7 @@ import zenoh
 from services.runtime import ZenohSettings, query_sync, zenoh_config
 from wmr import keys
 from wmr.errors import ConfigError
-from wmr.experiment import default_title, staged_dir, write_run_files
+from wmr.experiment import default_title, json_ready, staged_dir, write_run_files
 from wmr.messages import (
     ControllerStatus,
     Empty,
@@ -293,8 +294,13 @@ def run_live(a: argparse.Namespace, cfg: ExperimentConfig) -> int:
         session.close()
     from wmr.cli import format_metrics
 
-    print(format_metrics(metrics))
-    print(f"wrote {out}/: config.json metrics.json timeseries.csv run.mcap" + ("" if a.no_report else " report.png"))
+    if a.json:
+        print(json.dumps(json_ready(metrics), indent=2))
+    else:
+        print(format_metrics(metrics))
+        print(
+            f"wrote {out}/: config.json metrics.json timeseries.csv run.mcap" + ("" if a.no_report else " report.png")
+        )
     if metrics["interrupted"]:
         print("wmr: interrupted; the run was stopped and what was recorded is kept", file=sys.stderr)
         return 130

@@ -206,7 +206,7 @@ def test_live_experiment_writes_the_offline_files_plus_the_recording(stack: dict
     done = subprocess.run(
         [sys.executable, "-m", "wmr", "experiment", "--live", "--robot", ROBOT, "--connect", stack["endpoint"],
          "--trajectory", "circle", "--disturbance", "realistic", "--duration", "8", "--settle", "5",
-         "--control-hz", "30", "--out", str(out), "-q"],
+         "--control-hz", "30", "--out", str(out), "-q", "--json"],
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert done.returncode == 0, done.stdout + done.stderr
@@ -220,6 +220,7 @@ def test_live_experiment_writes_the_offline_files_plus_the_recording(stack: dict
     import json
 
     metrics = json.loads((out / "metrics.json").read_text())
+    assert json.loads(done.stdout) == metrics  # --json prints what metrics.json holds, as offline
     assert metrics["finite"] is True
     assert 25 < metrics["pose_rate_hz"] < 35
     assert metrics["steady_rms_error_m"] < 0.005  # converged from 14 cm within 5 s

@@ -209,7 +209,7 @@ def run_ab(
                 raise RuntimeError(f"sim/reset refused: {reply.error}")
             time.sleep(1.0)  # the tracker re-acquires the robot at its new place
             a = argparse.Namespace(
-                robot=CTRL, connect=endpoint, out=str(work / which), force=True, quiet=True, no_report=True
+                robot=CTRL, connect=endpoint, out=str(work / which), force=True, quiet=True, no_report=True, json=False
             )
             code = run_live(a, cfg)
             metrics = json.loads((work / which / "metrics.json").read_text())
