@@ -213,6 +213,78 @@ def cmd_list(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bound(a: argparse.Namespace) -> int:
+    import numpy as np
+
+    from wmr.bound import intervals, replay, solve
+    from wmr.sim import ExperimentConfig, resolve
+
+    if not (0.0 <= a.start < a.to and a.to < float("inf")):
+        raise ConfigError(f"--from and --to must satisfy 0 <= from < to, got --from {a.start:g} --to {a.to:g}")
+    intervals(a.start, a.to, a.dt)
+    cfg = ExperimentConfig(
+        trajectory=a.trajectory,
+        trajectory_params=_key_values(a.traj_param, "--traj-param"),
+        disturbance=a.disturbance,
+        duration=a.to,
+        settle_s=a.start,
+    )
+    rs = resolve(cfg)
+    robot = cfg.robot
+    if a.wheel_limit is not None:
+        import dataclasses
+
+        robot = dataclasses.replace(robot, wheel_speed_limit=a.wheel_limit)
+    out = Path(a.csv) if a.csv else None
+    if out is not None and not out.parent.is_dir():
+        raise ConfigError(f"--csv: folder {str(out.parent)!r} does not exist")
+    if not a.json:
+        print(
+            f"solving over [{a.start:g}, {a.to:g}] s in {a.dt:g} s intervals (about a minute per 60 s)...",
+            file=sys.stderr,
+        )
+    bound = solve(rs.trajectory, rs.profile, robot, a.start, a.to, a.dt)
+    rms_replay, max_replay = replay(bound, rs.trajectory, rs.profile, robot)
+    figures = {
+        "trajectory": rs.trajectory.params(),
+        "disturbance": rs.profile.name,
+        "from_s": a.start,
+        "to_s": a.to,
+        "dt_s": a.dt,
+        "wheel_speed_limit_rad_s": robot.wheel_speed_limit,
+        "rms_error_m": bound.rms_error_m,
+        "max_error_m": bound.max_error_m,
+        "replayed_rms_error_m": rms_replay,
+        "replayed_max_error_m": max_replay,
+        "saturation_fraction": bound.saturation_fraction,
+        "mean_abs_yaw_rate_rad_s": bound.mean_abs_yaw_rate_rad_s,
+        "solver_status": bound.solver_status,
+        "solve_s": bound.solve_s,
+    }
+    if out is not None:
+        ref = rs.trajectory.sample_many(bound.t)
+        wheels = np.vstack([bound.wheels, bound.wheels[-1:]])
+        table = np.column_stack([bound.t, bound.poses, ref[:, 0:2], wheels])
+        tmp = out.with_name(out.name + ".partial")
+        np.savetxt(tmp, table, delimiter=",", header="t,x,y,theta,x_d,y_d,omega_r,omega_l", comments="", fmt="%.9g")
+        tmp.replace(out)
+    if a.json:
+        print(json.dumps(figures, indent=2))
+        return 0
+    print(
+        f"best tracking found for any controller on {a.trajectory} under {rs.profile.name}, "
+        f"t in [{a.start:g}, {a.to:g}] s\n"
+        f"(kinematic relaxation: perfect inner loop, |wheel speed| <= {robot.wheel_speed_limit:g} rad/s, "
+        "the future known):\n"
+        f"  RMS |e| {1000 * bound.rms_error_m:.2f} mm, max {1000 * bound.max_error_m:.1f} mm "
+        f"(IPOPT {bound.solver_status}, {bound.solve_s:.0f} s)\n"
+        f"  replayed through the core's kinematics: RMS {1000 * rms_replay:.2f} mm, max {1000 * max_replay:.1f} mm\n"
+        f"  mean |yaw rate| {bound.mean_abs_yaw_rate_rad_s:.2f} rad/s, a wheel at the limit "
+        f"{100 * bound.saturation_fraction:.0f} % of the time" + (f"\nwrote {out}" if out is not None else "")
+    )
+    return 0
+
+
 #: Commands that belong to service processes: ``wmr NAME ARGS`` runs ``MODULE.main(ARGS)``.
 DELEGATED: dict[str, tuple[str, str]] = {
     "simulator": ("services.simulator.service", "run the real-time simulated robot (plant, motors, camera pose)"),
@@ -303,6 +375,30 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--robot", default="<robot>", help="robot name to fill in")
     k.add_argument("--markdown", action="store_true", help="print docs/keys.md")
     k.set_defaults(func=cmd_keys)
+
+    bd = sub.add_parser(
+        "bound",
+        help="the best tracking error a controller could reach (optimal control; needs casadi)",
+        description=(
+            "Solve for the pose and wheel speeds that minimise the tracking error over a window, knowing the "
+            "future of the reference and the disturbance, with a perfect inner loop and the wheel-speed "
+            "limit. The answer is a trajectory that really reaches this error (replayed to check); no "
+            "controller on the real robot can do better than the true optimum, which is at or below it. "
+            "Compare a run's steady RMS error with it."
+        ),
+        epilog="example:\n  wmr bound --trajectory circle --disturbance paper --from 60 --to 120",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    bd.add_argument("--trajectory", default="circle", help="trajectory name (default circle)")
+    bd.add_argument("--traj-param", action="append", metavar="KEY=VALUE", help="trajectory parameter, repeatable")
+    bd.add_argument("--disturbance", default="paper", help="profile name or .toml/.json file (default paper)")
+    bd.add_argument("--from", dest="start", type=float, default=60.0, help="window start, s (default 60)")
+    bd.add_argument("--to", type=float, default=120.0, help="window end, s (default 120)")
+    bd.add_argument("--dt", type=float, default=0.05, help="control interval of the optimiser, s (default 0.05)")
+    bd.add_argument("--wheel-limit", type=float, help="wheel-speed limit, rad/s (default the robot's, 10)")
+    bd.add_argument("--csv", help="also write the optimal trajectory and wheel speeds to this CSV file")
+    bd.add_argument("--json", action="store_true", help="print the figures as JSON")
+    bd.set_defaults(func=cmd_bound)
 
     for name, (_, text) in DELEGATED.items():
         sub.add_parser(name, help=text, add_help=False)
