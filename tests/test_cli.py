@@ -167,6 +167,15 @@ def test_empty_steady_window_gives_null_not_nan(wmr: WmrRunner, tmp_path: Path) 
     assert {p.name for p in (tmp_path / "o").iterdir()} == RUN_FILES - {"report.png"}
 
 
+def test_empty_steady_window_says_so_in_the_text_summary(wmr: WmrRunner) -> None:
+    proc = wmr("experiment", "--duration", "1", "--settle", "5", "--out", "o", "-q", "--no-report")
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    assert lines[0].startswith("note: the run ends before the settling time")
+    assert "nan" not in proc.stdout.lower()
+    assert "max cmd step     n/a" in proc.stdout
+
+
 def test_human_readable_output_and_force(wmr: WmrRunner, tmp_path: Path) -> None:
     out = tmp_path / "occupied"
     out.mkdir()

@@ -143,14 +143,21 @@ def format_metrics(m: dict[str, Any]) -> str:
         v = m.get(k)
         return "n/a" if v is None or v != v else f"{v * 1000:.3f} mm"
 
+    def num(k: str, fmt: str, unit: str) -> str:
+        v = m.get(k)
+        return "n/a" if v is None or v != v else f"{format(v, fmt)} {unit}"
+
+    steady = m.get("steady_rms_error_m")
+    empty = steady is None or steady != steady
     return "\n".join(
-        [
+        (["note: the run ends before the settling time (--settle): no steady-state figures"] if empty else [])
+        + [
             f"steady RMS |e|   {mm('steady_rms_error_m')}   (max {mm('steady_max_error_m')})",
             f"whole-run RMS    {mm('rms_error_m')}   (max {mm('max_error_m')})",
-            f"max cmd step     {m['max_cmd_step_rad_s']:.3f} rad/s after settling",
+            f"max cmd step     {num('max_cmd_step_rad_s', '.3f', 'rad/s')} after settling",
             f"max wheel speed  {m['max_wheel_speed_rad_s']:.2f} rad/s (limit {m['wheel_speed_limit_rad_s']:g})",
             f"saturated        {100 * m['saturation_fraction']:.1f} % of steps",
-            f"observer RMS err {m['observer_rms_error']:.3g} m/s",
+            f"observer RMS err {num('observer_rms_error', '.3g', 'm/s')}",
             f"speed            {m['real_time_factor']:.0f}x real time ({m['wall_time_s']:.2f} s wall)",
             f"finite           {'yes' if m['finite'] else 'NO - the run diverged'}",
         ]
