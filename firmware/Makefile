@@ -1,16 +1,29 @@
-# Host build of the firmware's protocol, PI and MCU logic, and their unit tests.
-# `make -C firmware test` (the top-level `make test` calls it). The sketch itself is built with
-# the Arduino IDE or arduino-cli (see README.md).
+# Host build of the firmware's protocol, PI and MCU logic, and their unit tests, then the whole
+# sketch for an Arduino Uno when an AVR toolchain is installed (Debian: gcc-avr avr-libc
+# arduino-core-avr arduino-mk; CI installs them). `make -C firmware test` (the top-level
+# `make test` calls it). Flashing: the Arduino IDE or arduino-cli (see README.md).
 CXX      ?= g++
 CXXFLAGS ?= -std=c++17 -O2 -Wall -Wextra -Werror -Wshadow -fno-exceptions
 SRC      := wmr_dob_fw/src
 BUILD    := build
 OBJS     := $(BUILD)/wmr_protocol.o $(BUILD)/wheel_pi.o $(BUILD)/mcu_core.o
 
-.PHONY: test clean
+ARDUINO_MK := /usr/share/arduino/Arduino.mk
+
+.PHONY: test avr clean
 
 test: $(BUILD)/test_firmware
 	./$(BUILD)/test_firmware test/vectors.csv
+	@if [ -f $(ARDUINO_MK) ] && command -v avr-gcc >/dev/null; then $(MAKE) --no-print-directory avr; \
+	else echo "AVR build skipped: no avr-gcc / Arduino.mk (apt-get install gcc-avr avr-libc arduino-core-avr arduino-mk)"; fi
+
+# The sketch for an Uno (ATmega328P) with Debian's Arduino core and Arduino.mk: it must build
+# without warnings from our code and fit; avr-size prints flash and RAM use.
+avr: | $(BUILD)
+	@$(MAKE) --no-print-directory -f avr.mk ARDUINO_MK=$(ARDUINO_MK) OBJDIR=$(abspath $(BUILD))/avr \
+		> $(BUILD)/avr.log 2>&1 || { cat $(BUILD)/avr.log; echo "AVR build FAILED"; exit 1; }
+	@if grep -E "wmr_dob_fw/[^ ]*:[0-9]+:[0-9]+: warning" $(BUILD)/avr.log; then echo "AVR build: warnings in our code"; exit 1; fi
+	@echo "AVR build (Uno, ATmega328P): $$(grep -E '^(Program|Data):' $(BUILD)/avr.log | tr -s ' ' | tr '\n' ' ')"
 
 $(BUILD)/%.o: $(SRC)/%.cpp $(wildcard $(SRC)/*.h) | $(BUILD)
 	$(CXX) $(CXXFLAGS) -c $< -o $@

@@ -99,6 +99,9 @@ def test_emulator_estop_clear_gains_ping_and_errors() -> None:
     assert mcu.sp_r == 2.0  # the NaN was not applied
     mcu.receive(p.encode(p.Ping(1), 20))  # 13..19 never came
     assert mcu.rx_seq.dropped == 7
+    # a host that reconnects numbers its frames from 0 again: not a loss
+    mcu.receive(p.encode(p.Hello(p.VERSION), 0) + p.encode(p.Ping(2), 1))
+    assert mcu.rx_seq.dropped == 7
 
 
 # --- the emulator on a pty, the link, the command line -------------------------------------------
@@ -352,3 +355,19 @@ def test_full_serial_path_tracks_estops_and_survives_an_unplug(
         for proc in reversed(procs):
             stop(proc)
     assert not link.exists()
+
+
+@pytest.mark.parametrize(
+    ("kw", "needle"),
+    [
+        ({"kp": 0.8, "ki": 17.5, "u_max": 0.0}, "u_max must be a positive voltage"),
+        ({"u_max": 6.0}, "--u-max is sent with the gains"),
+        ({"kp": 0.8}, "both --kp and --ki"),
+    ],
+)
+def test_bridge_config_refuses_gains_it_cannot_send(kw: dict[str, float], needle: str) -> None:
+    from services.motor_bridge.service import BridgeConfig
+    from wmr.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=needle):
+        BridgeConfig(port="/dev/null", **kw)  # type: ignore[arg-type]

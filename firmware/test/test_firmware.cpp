@@ -324,6 +324,38 @@ static void test_pid_watchdog_estop() {
   CHECK(e.code == E_BAD_VALUE && c.setpoint_right() == 3.0f);
 }
 
+static void test_hello_restarts_sequence_tracking() {
+  // A host that reconnects starts its sequence numbers at 0 again: that is not a loss.
+  FakeHal hal;
+  McuCore c(hal, McuConfig());
+  for (uint8_t s = 0; s < 40; ++s) feed(c, frame(T_PING, Ping{s}, s), 0);
+  CHECK(c.rx_dropped() == 0);
+  feed(c, frame(T_HELLO, Hello{1}, 0), 0);
+  feed(c, frame(T_PING, Ping{1}, 1), 0);
+  CHECK(c.rx_dropped() == 0);
+  feed(c, frame(T_PING, Ping{3}, 3), 0);  // but a gap inside a session still counts
+  CHECK(c.rx_dropped() == 1);
+}
+
+static void test_speed_over_the_time_that_passed() {
+  // 5 rad/s on both wheels; periods late, early and on time all read 5 rad/s.
+  FakeHal hal;
+  McuConfig cfg;
+  McuCore c(hal, cfg);
+  const double ticks_per_us = cfg.ticks_per_rev / 6.283185307179586 * 5.0 * 1e-6;
+  const uint32_t times[] = {0, 1000, 2000, 3900, 4000, 5000, 7500, 7600, 9000, 10000};
+  for (size_t k = 0; k < sizeof times / sizeof times[0]; ++k) {
+    hal.tr = static_cast<int32_t>(ticks_per_us * times[k] + 0.5);
+    hal.tl = -hal.tr;
+    c.control(times[k]);
+    if (k == 0) continue;
+    // rounding the tick counts costs at most one tick over the period's span
+    float one_tick = static_cast<float>(6.283185307179586 / cfg.ticks_per_rev / ((times[k] - times[k - 1]) * 1e-6));
+    CHECK(fabsf(c.speed_right() - 5.0f) <= one_tick);
+    CHECK(fabsf(c.speed_left() + 5.0f) <= one_tick);
+  }
+}
+
 static void test_gains_and_watchdog_config() {
   FakeHal hal;
   McuCore c(hal, McuConfig());
@@ -424,6 +456,8 @@ int main(int argc, char** argv) {
   test_handshake_and_ping();
   test_pid_watchdog_estop();
   test_gains_and_watchdog_config();
+  test_hello_restarts_sequence_tracking();
+  test_speed_over_the_time_that_passed();
   test_fuzz();
   printf("%d checks, %d failed\n", g_checks, g_failed);
   return g_failed ? 1 : 0;

@@ -8,6 +8,9 @@
 //
 // Build: Arduino IDE or `arduino-cli compile --fqbn arduino:avr:uno firmware/wmr_dob_fw`.
 #include <Arduino.h>
+#if defined(__AVR__)
+#include <avr/wdt.h>
+#endif
 
 #include "src/mcu_core.h"
 
@@ -22,26 +25,41 @@ const int8_t DIR_R = 1, DIR_L = -1;              // +1 / -1: which way is forwar
 
 volatile int32_t g_ticks_r = 0, g_ticks_l = 0;
 
+// Interrupt budget: x2 decoding gives 2 * CPR * gear edges per wheel revolution, i.e. at the
+// 10 rad/s limit 10 / (2 pi) * 2 * 500 * 38.3 = 61 000 edges/s per wheel. The handlers read the
+// pins straight from their port registers (about 3 us per edge on a 16 MHz AVR, against ~10 us
+// with digitalRead), so two wheels at the limit take ~35 % of an Uno's time. With a finer
+// encoder or a faster robot, use a board with hardware quadrature counters (STM32 timers in
+// encoder mode, ESP32 PCNT, Teensy 4 QuadEncoder) or the motors' output-shaft encoders.
+struct FastPin {
+  volatile uint8_t* in;
+  uint8_t mask;
+  void attach(uint8_t pin) {
+    in = portInputRegister(digitalPinToPort(pin));
+    mask = digitalPinToBitMask(pin);
+  }
+  bool read() const { return (*in & mask) != 0; }
+};
+FastPin g_r_a, g_r_b, g_l_a, g_l_b;
+
 void isr_right() {  // x2 decoding: every edge of A, direction from B
-  bool a = digitalRead(PIN_ENC_R_A), b = digitalRead(PIN_ENC_R_B);
-  g_ticks_r += (a == b) ? DIR_R : -DIR_R;
+  g_ticks_r += (g_r_a.read() == g_r_b.read()) ? DIR_R : -DIR_R;
 }
 void isr_left() {
-  bool a = digitalRead(PIN_ENC_L_A), b = digitalRead(PIN_ENC_L_B);
-  g_ticks_l += (a == b) ? DIR_L : -DIR_L;
+  g_ticks_l += (g_l_a.read() == g_l_b.read()) ? DIR_L : -DIR_L;
 }
 
 // Bytes to the host go through a ring buffer drained without blocking, so a feedback frame
 // never stalls the 1 kHz loop (the AVR core's own TX buffer is only 64 bytes).
 class BoardHal : public wmr::Hal {
  public:
-  void write(const uint8_t* data, size_t n) override {
-    for (size_t i = 0; i < n; ++i) {
-      uint8_t next = static_cast<uint8_t>(head_ + 1);
-      if (next == tail_) { ++tx_overruns; return; }  // full: drop the rest of this frame
-      buf_[head_] = data[i];
-      head_ = next;
+  void write(const uint8_t* data, size_t n) override {  // one whole frame, or nothing
+    uint8_t used = static_cast<uint8_t>(head_ - tail_);
+    if (n > static_cast<size_t>(255 - used)) {  // no room: drop the frame whole, so the host
+      ++tx_overruns;                              // loses one frame, not two half frames
+      return;
     }
+    for (size_t i = 0; i < n; ++i) buf_[head_++] = data[i];
   }
   void drain() {
     int room = Serial.availableForWrite();
@@ -89,9 +107,14 @@ void setup() {
   pinMode(PIN_PWM_R, OUTPUT); pinMode(PIN_DIR_R, OUTPUT);
   pinMode(PIN_PWM_L, OUTPUT); pinMode(PIN_DIR_L, OUTPUT);
   hal.set_volts(0.0f, 0.0f);
+  g_r_a.attach(PIN_ENC_R_A); g_r_b.attach(PIN_ENC_R_B);
+  g_l_a.attach(PIN_ENC_L_A); g_l_b.attach(PIN_ENC_L_B);
   attachInterrupt(digitalPinToInterrupt(PIN_ENC_R_A), isr_right, CHANGE);
   attachInterrupt(digitalPinToInterrupt(PIN_ENC_L_A), isr_left, CHANGE);
   Serial.begin(115200);
+#if defined(__AVR__)
+  wdt_enable(WDTO_60MS);  // a hung loop resets the board (motors off at reset), not 250 ms later
+#endif
   next_tick_us = micros();
 }
 
@@ -107,4 +130,7 @@ void loop() {
     core.control(now);
   }
   hal.drain();
+#if defined(__AVR__)
+  wdt_reset();
+#endif
 }

@@ -130,6 +130,8 @@ class McuEmulator:
             self.on_output()
 
     def _handle(self, raw: p.RawFrame) -> None:
+        if raw.type == p.Hello.TYPE:  # a new host session numbers its frames afresh: no gap before it
+            self.rx_seq.last = None
         self.rx_seq.see(raw.seq)
         if raw.type not in HOST_TYPES:
             self._error(p.E_UNKNOWN_TYPE, raw.type, raw.seq)

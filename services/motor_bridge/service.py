@@ -5,7 +5,10 @@ link, and the wheels' state back (protocol: ``docs/serial-protocol.md``).
   ``--command-hz`` so the MCU's watchdog stays fed; zeros instead when no command came for
   ``--cmd-timeout`` or the controller's liveliness token ``alive/<controller>`` disappears;
   a command with reason ``estop`` sends ESTOP (the MCU zeroes its motors on receipt) and the
-  first command after it that is not an e-stop sends CLEAR.
+  first command after it that is not an e-stop sends CLEAR. The e-stop state lives in the
+  controller (it sends ``estop`` commands until cleared there); the MCU latches only what a
+  bridge sent, so an MCU still latched by an earlier bridge process is cleared once the
+  controller commands normally (the operator has cleared it since).
 * ``wheels/state`` out: every FEEDBACK frame of the MCU (100 Hz), as a WheelState.
 * ``bridge/health`` out at 2 Hz and on every link change: round-trip time (PING at 5 Hz),
   CRC errors, dropped frames both ways, reconnects, the MCU's firmware and protocol version.
@@ -78,6 +81,10 @@ class BridgeConfig:
             v = getattr(self, name)
             if v is not None and not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"{name} must be a number >= 0, got {v!r}")
+        if self.u_max is not None and not self.u_max > 0:
+            raise ConfigError(f"u_max must be a positive voltage, got {self.u_max!r}")
+        if self.u_max is not None and self.kp is None:
+            raise ConfigError("--u-max is sent with the gains: give --kp and --ki too")
         if (self.kp is None) != (self.ki is None):
             raise ConfigError("give both --kp and --ki (or neither)")
 
@@ -312,7 +319,8 @@ class Bridge:
         reader.start()
         self._send(p.SetWatchdog(self.cfg.watchdog_ms))
         if self.cfg.kp is not None and self.cfg.ki is not None:
-            self._send(p.SetGains(self.cfg.kp, self.cfg.ki, 0.0, self.cfg.u_max or 12.0, self.cfg.speed_limit))
+            u_max = 12.0 if self.cfg.u_max is None else self.cfg.u_max
+            self._send(p.SetGains(self.cfg.kp, self.cfg.ki, 0.0, u_max, self.cfg.speed_limit))
         self._send(p.GetGains())
         if self.estop:
             self._send(p.Estop())

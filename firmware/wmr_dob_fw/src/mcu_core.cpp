@@ -74,7 +74,8 @@ void McuCore::receive(const uint8_t* data, size_t n, uint32_t now_us) {
 }
 
 void McuCore::handle(const RawFrame& f, uint32_t now_us) {
-  if (have_rx_seq_) rx_dropped_ += static_cast<uint8_t>(f.seq - last_rx_seq_ - 1);
+  // A HELLO starts a new host session whose sequence numbers start afresh: no gap before it.
+  if (have_rx_seq_ && f.type != T_HELLO) rx_dropped_ += static_cast<uint8_t>(f.seq - last_rx_seq_ - 1);
   last_rx_seq_ = f.seq;
   have_rx_seq_ = true;
   int want;
@@ -180,7 +181,13 @@ void McuCore::control(uint32_t now_us) {
   now_us_ = now_us;
   int32_t tr, tl;
   hal_.read_ticks(tr, tl);
-  float per_tick = TWO_PI_F / static_cast<float>(cfg_.ticks_per_rev) * static_cast<float>(cfg_.pid_hz);
+  // Speed over the time that really passed since the last period: a late period (a busy loop)
+  // followed by one that catches up would otherwise read as a speed spike and a dip.
+  uint32_t nominal_us = 1000000u / cfg_.pid_hz;
+  uint32_t span_us = have_ticks_ ? now_us - last_ctrl_us_ : nominal_us;
+  if (span_us == 0) span_us = nominal_us;
+  last_ctrl_us_ = now_us;
+  float per_tick = TWO_PI_F / static_cast<float>(cfg_.ticks_per_rev) * (1.0e6f / static_cast<float>(span_us));
   if (have_ticks_) {
     w_r_ = static_cast<float>(static_cast<int32_t>(static_cast<uint32_t>(tr) - static_cast<uint32_t>(ticks_r_))) * per_tick;
     w_l_ = static_cast<float>(static_cast<int32_t>(static_cast<uint32_t>(tl) - static_cast<uint32_t>(ticks_l_))) * per_tick;

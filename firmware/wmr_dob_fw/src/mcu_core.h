@@ -37,7 +37,8 @@ class McuCore {
   McuCore(Hal& hal, const McuConfig& cfg);
   // Bytes from the host, at MCU time now_us (frames are handled as soon as complete).
   void receive(const uint8_t* data, size_t n, uint32_t now_us);
-  // One PID period at MCU time now_us: call at cfg.pid_hz.
+  // One PID period at MCU time now_us: call at cfg.pid_hz. The wheel speeds are measured over
+  // the time since the previous call, so a late or early period does not distort them.
   void control(uint32_t now_us);
 
   // state, for the tests and the sketch's diagnostics
@@ -45,6 +46,8 @@ class McuCore {
   float setpoint_left() const { return sp_l_; }
   float volts_right() const { return u_r_; }
   float volts_left() const { return u_l_; }
+  float speed_right() const { return w_r_; }  // measured, rad/s
+  float speed_left() const { return w_l_; }
   bool watchdog_tripped() const { return wd_; }
   bool estopped() const { return estop_; }
   uint16_t watchdog_ms() const { return wd_ms_; }
@@ -68,6 +71,7 @@ class McuCore {
   float sp_r_ = 0, sp_l_ = 0, u_r_ = 0, u_l_ = 0, i_r_ = 0, i_l_ = 0, w_r_ = 0, w_l_ = 0;
   int32_t ticks_r_ = 0, ticks_l_ = 0;
   bool have_ticks_ = false;
+  uint32_t last_ctrl_us_ = 0;  // MCU time of the last control period
   bool wd_ = true;  // no command yet: motors at zero
   bool estop_ = false;
   uint32_t last_cmd_us_ = 0;

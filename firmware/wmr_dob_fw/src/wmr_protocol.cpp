@@ -147,7 +147,7 @@ size_t encode_frame(uint8_t type, uint8_t seq, const uint8_t* payload, size_t n,
   if (n + 4 > MAX_DECODED) return 0;
   body[0] = type;
   body[1] = seq;
-  memcpy(body + 2, payload, n);
+  if (n) memcpy(body + 2, payload, n);  // payload may be null when n == 0
   uint16_t crc = crc16(body, n + 2);
   body[n + 2] = crc & 0xFF;
   body[n + 3] = crc >> 8;
