@@ -150,6 +150,7 @@ def rows_from_wire(rs: Resolved, got: dict[str, list[Any]], t0: float) -> np.nda
                 st.e1, st.e2, st.e1_used, cmd.right, cmd.left, w_r, w_l,
                 st.dhat1, st.dhat2, d1, d2, dl1, dl2,
                 true_pose.x, true_pose.y, true_pose.theta, math.hypot(te1, te2), u_r, u_l, float(sat), payload,
+                ref.ax, ref.ay,
             )
         )  # fmt: skip
     rows.sort(key=lambda row: row[0])

@@ -327,3 +327,38 @@ def test_make_controller_accepts_numeric_strings() -> None:
     ctrl = make_controller("dob", overrides={"lambda1": "3", "observer": "euler"})
     p = ctrl.params()
     assert p["lambda1"] == 3.0 and p["observer"] == "euler" and p["name"] == "dob"
+
+
+def test_pose_latency_delays_the_measured_pose_by_exactly_that_time() -> None:
+    # 50 Hz control, 20 ms latency: each step sees the plant as the previous step's truth.
+    run = simulate(ExperimentConfig(disturbance="realistic", duration=4.0, control_hz=50.0, pose_latency_s=0.02))
+    t, x, y, th = (run.col(c) for c in ("t", "x", "y", "theta"))
+    tx, ty, tth = (run.col(c) for c in ("x_true", "y_true", "theta_true"))
+    assert t[0] == t[1] == 0.0 and np.allclose(np.diff(t[1:]), 0.02)  # stamped at capture: 0, 0, 0.02, ...
+    np.testing.assert_array_equal(x[2:], tx[1:-1])
+    np.testing.assert_array_equal(y[2:], ty[1:-1])
+    np.testing.assert_array_equal(th[2:], tth[1:-1])
+
+
+def test_a_camera_like_latency_costs_little() -> None:
+    # The live stack measures ~13 ms from capture to command and tracks to 0.7 mm at 30 Hz.
+    base = dict(disturbance="realistic", duration=70.0, settle_s=50.0, control_hz=30.0)
+    without = compute_metrics(simulate(ExperimentConfig(**base)), 50.0, LIMIT)  # type: ignore[arg-type]
+    late = compute_metrics(simulate(ExperimentConfig(**base, pose_latency_s=0.013)), 50.0, LIMIT)  # type: ignore[arg-type]
+    assert late["steady_rms_error_m"] < 2.0 * without["steady_rms_error_m"] + 0.5e-3
+
+
+def test_the_timeseries_holds_everything_the_controller_used() -> None:
+    # Replaying the logged pose and reference through a fresh controller gives the logged
+    # commands, inside the delta band too (its yaw feed-forward needs the reference acceleration).
+    run = simulate(ExperimentConfig(disturbance="realistic", duration=20.0, control_hz=30.0))
+    ctrl = make_controller("dob")
+    cols = ("t", "x", "y", "theta", "x_d", "y_d", "xd_dot", "yd_dot", "xd_ddot", "yd_ddot")
+    table = np.column_stack([run.col(c) for c in cols])
+    cmds = np.array(
+        [ctrl.step(row[0], Pose(*row[1:4]), RefSample(row[0], *row[4:])) for row in table.tolist()], dtype=float
+    )
+    inside = np.abs(run.col("e1")) <= 0.01
+    assert inside.mean() > 0.3  # the band is really exercised
+    np.testing.assert_allclose(cmds[:, 0], run.col("omega_r_cmd"), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(cmds[:, 1], run.col("omega_l_cmd"), rtol=0, atol=1e-9)

@@ -48,6 +48,7 @@ COLUMNS = (
     "u_r", "u_l",  # motor voltages being applied, V
     "saturated",  # 1 if the command was clamped or a motor was at its voltage limit
     "payload_kg",  # payload carried
+    "xd_ddot", "yd_ddot",  # reference acceleration (the yaw feed-forward inside the delta band uses it)
 )  # fmt: skip
 
 
@@ -217,9 +218,15 @@ def simulate(cfg: ExperimentConfig | Resolved, progress: Callable[[float], None]
     rng = np.random.default_rng(c.seed)
     noise = rng.standard_normal((n_ctrl, 3)) * np.array([c.pose_noise_m, c.pose_noise_m, c.pose_noise_rad])
     latency_steps = round(c.pose_latency_s * c.physics_hz)
-    history: list[Any] = []  # past plant states for latency, newest last
+    # With latency, step k sees the plant as it was at physics step i0(k) - latency_steps:
+    # those states are captured while the plant advances (snapshots by physics step).
+    starts = [round(k * c.physics_hz / c.control_hz) for k in range(n_ctrl)]
+    captures = sorted({i - latency_steps for i in starts if i - latency_steps > 0}) if latency_steps else []
+    snapshots: dict[int, Any] = {}
+    next_capture = 0  # index into captures
 
     state = initial_state(initial_pose(traj, c.initial_offset))
+    start_state = state
     consts = consts_at(0.0)
     r, b, umax = consts.r, consts.b, consts.u_max
     rows: list[tuple[float, ...]] = []
@@ -232,10 +239,9 @@ def simulate(cfg: ExperimentConfig | Resolved, progress: Callable[[float], None]
         t = i0 * dt
         consts = consts_at(t)
         if latency_steps:
-            history.append(state)
-            seen = history[-1 - latency_steps] if len(history) > latency_steps else history[0]
-            del history[: max(0, len(history) - latency_steps - 1)]
-            t_seen = max(0.0, t - latency_steps * dt)
+            i_seen = i0 - latency_steps
+            seen = snapshots.pop(i_seen) if i_seen > 0 else start_state
+            t_seen = max(0, i_seen) * dt
         else:
             seen, t_seen = state, t
         nx, ny, nth = noise[k]
@@ -268,10 +274,19 @@ def simulate(cfg: ExperimentConfig | Resolved, progress: Callable[[float], None]
                 state.x, state.y, state.theta,
                 math.hypot(te1, te2), state.u_r, state.u_l, float(sat),
                 c.load_kg + profile.payload_add_at(t),
+                ref_seen.ax, ref_seen.ay,
             )
         )  # fmt: skip
-        if i1 > i0:
-            state = advance(state, cmd.right, cmd.left, t, i1 - i0, consts, profile, grid, i0)
+        cur = i0
+        while next_capture < len(captures) and captures[next_capture] < i1:
+            j = captures[next_capture]
+            if j > cur:
+                state = advance(state, cmd.right, cmd.left, cur * dt, j - cur, consts, profile, grid, cur)
+                cur = j
+            snapshots[j] = state
+            next_capture += 1
+        if i1 > cur:
+            state = advance(state, cmd.right, cmd.left, cur * dt, i1 - cur, consts, profile, grid, cur)
         if not (math.isfinite(state.x) and math.isfinite(state.y) and math.isfinite(state.w_r)):
             finite = False
             break
