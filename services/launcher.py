@@ -12,11 +12,13 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import ctypes
 import json
 import os
 import signal
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
@@ -36,6 +38,21 @@ SIM_STACK: tuple[str, ...] = ("simulator", "camera-sim", "vision", "motor_bridge
 #: What `wmr up` starts by default: the stack and the web dashboard.
 DEFAULT_SERVICES: tuple[str, ...] = (*SIM_STACK, "dashboard")
 DASHBOARD_URL = "http://127.0.0.1:8080"
+
+
+def _die_with_parent(parent: int) -> Callable[[], None] | None:
+    """For the child, between fork and exec: ask Linux for SIGTERM when the launcher dies, so
+    a launcher killed by ``kill -9`` or a crash leaves no services behind (elsewhere: None)."""
+    if not sys.platform.startswith("linux"):
+        return None
+
+    def arm() -> None:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+        if os.getppid() != parent:  # the launcher died before the request was armed
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    return arm
 
 
 @dataclass
@@ -118,7 +135,12 @@ class Supervisor:
         c.log.write(f"\n--- {time.strftime('%Y-%m-%d %H:%M:%S')} starting: {' '.join(c.argv)}\n".encode())
         c.log.flush()
         c.proc = await asyncio.create_subprocess_exec(
-            *c.argv, stdin=asyncio.subprocess.DEVNULL, stdout=c.log, stderr=c.log, start_new_session=True
+            *c.argv,
+            stdin=asyncio.subprocess.DEVNULL,
+            stdout=c.log,
+            stderr=c.log,
+            start_new_session=True,  # Ctrl-C reaches the launcher only; it stops the children in order
+            preexec_fn=_die_with_parent(os.getpid()),
         )
         c.started = time.monotonic()
 
@@ -193,7 +215,7 @@ class Supervisor:
         loop = asyncio.get_running_loop()
         router = await asyncio.to_thread(open_router, self.endpoint)
         stop = asyncio.Event()
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # SIGHUP: its terminal was closed
             loop.add_signal_handler(sig, stop.set)
 
         def on_alive(sample: zenoh.Sample) -> None:  # zenoh thread: hand over only

@@ -195,8 +195,35 @@ def test_wmr_up_starts_supervises_and_stops(tmp_path: Path) -> None:
         out, _ = up.communicate(timeout=20)
     assert up.returncode == 0, out
     assert "stopped" in out
-    left = subprocess.run(["pgrep", "-f", f"--robot {ROBOT} --connect {endpoint}"], capture_output=True, text=True)
-    assert left.stdout.strip() == "", "children must be gone after Ctrl-C"
+    left = subprocess.run(
+        ["pgrep", "-f", "--", f"--robot {ROBOT} --connect {endpoint}"], capture_output=True, text=True
+    )
+    assert left.returncode == 1 and left.stdout.strip() == "", "children must be gone after Ctrl-C"
+
+
+@pytest.mark.parametrize("sig", [signal.SIGHUP, signal.SIGKILL], ids=["terminal-closed", "kill-9"])
+def test_wmr_up_killed_or_hung_up_leaves_no_service_behind(tmp_path: Path, sig: signal.Signals) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    up = subprocess.Popen(
+        [sys.executable, "-m", "wmr", "up", "--robot", ROBOT, "--listen", endpoint, "--no-status",
+         "--services", "simulator,controller", "--log-dir", str(tmp_path / "logs")],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    children = lambda: subprocess.run(  # noqa: E731
+        ["pgrep", "-f", "--", f"--robot {ROBOT} --connect {endpoint}"], capture_output=True, text=True
+    ).stdout.split()
+    try:
+        wait_until(lambda: len(children()) == 2, 30, "simulator and controller started")
+        up.send_signal(sig)
+        up.communicate(timeout=20)
+        wait_until(lambda: not children(), 10, "the services gone with their launcher")
+    finally:
+        up.kill()
+        up.communicate()
+        for pid in children():
+            os.kill(int(pid), signal.SIGKILL)
+    if sig == signal.SIGHUP:
+        assert up.returncode == 0  # a clean stop, as on Ctrl-C
 
 
 def test_live_experiment_writes_the_offline_files_plus_the_recording(stack: dict[str, Any]) -> None:
