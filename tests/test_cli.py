@@ -240,19 +240,21 @@ def test_bad_input_exits_2_and_writes_nothing(
 # --- Ctrl-C -------------------------------------------------------------------------------
 
 
-def test_ctrl_c_exits_130_and_leaves_nothing(tmp_path: Path) -> None:
-    proc = popen_wmr("experiment", "--duration", "2000", "--settle", "2", "--out", "long", cwd=tmp_path)
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "kill"])
+def test_ctrl_c_exits_130_and_leaves_nothing(tmp_path: Path, sig: signal.Signals) -> None:
+    # The output folder's parents do not exist yet: the run makes them, and removes them again.
+    proc = popen_wmr("experiment", "--duration", "2000", "--settle", "2", "--out", "new/long", cwd=tmp_path)
     try:
         # Wait until the run is under way (its hidden work folder exists), at least 1.5 s.
         started = time.monotonic()
-        while not leftovers(tmp_path) or time.monotonic() - started < 1.5:
+        while not (tmp_path / "new").is_dir() or not leftovers(tmp_path / "new") or time.monotonic() - started < 1.5:
             assert proc.poll() is None, proc.communicate()
             assert time.monotonic() - started < 30, "the run never started"
             time.sleep(0.05)
         # Python swallows a KeyboardInterrupt raised inside a finalizer ("Exception ignored in
         # __del__"), so a Ctrl-C can, rarely, be lost; a user presses it again, and so do we.
         for _ in range(3):
-            proc.send_signal(signal.SIGINT)
+            proc.send_signal(sig)
             try:
                 _, stderr = proc.communicate(timeout=5)
                 break
@@ -267,8 +269,32 @@ def test_ctrl_c_exits_130_and_leaves_nothing(tmp_path: Path) -> None:
     assert proc.returncode == 130, stderr
     assert "interrupted" in stderr
     assert "Traceback" not in stderr
-    assert not (tmp_path / "long").exists()
-    assert leftovers(tmp_path) == []
+    assert not (tmp_path / "new").exists()  # nothing the run made is left, not even the parent
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (("--out", "a_file/sub"), "cannot create it"),
+        (("--out", "/proc/no/such/dir"), "cannot create it"),
+        (("--pose-latency", "5", "--duration", "5"), "pose_latency_s"),
+    ],
+)
+def test_unusable_settings_and_folders_are_named(
+    wmr: WmrRunner, tmp_path: Path, args: tuple[str, ...], needle: str
+) -> None:
+    (tmp_path / "a_file").write_text("not a folder")
+    cmd = ("experiment", "-q", "--no-report", *args)
+    assert_config_error(wmr(*cmd) if "--out" in args else wmr(*cmd, "--out", "o"), needle)
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_trajectory_faster_than_the_control_rate_finishes(wmr: WmrRunner) -> None:
+    # A loop every 6 ns: no per-loop figures (billions of loops), and the run still ends.
+    proc = wmr("experiment", "--traj-param", "omega=1e9", "--duration", "5", "--settle", "1", "--out", "o", "-q",
+               "--no-report", "--json", timeout=60)  # fmt: skip
+    assert proc.returncode in (0, 1), proc.stderr
+    assert "per_loop" not in strict_json(proc.stdout)
 
 
 # --- list and help ------------------------------------------------------------------------

@@ -83,6 +83,44 @@ def test_first_command_gives_e_dot_minus_lambda_e(name: str, overrides: dict[str
     assert accepted > 150
 
 
+@pytest.mark.parametrize("name", ["dob", "nodob"])
+@pytest.mark.parametrize("trajectory", ["circle", "eight"])
+def test_closed_loop_v_decreases_while_outside_the_band(name: str, trajectory: str) -> None:
+    """The whole closed loop, not one step: the kinematic robot (eqs 1, 3, no slip) under the
+    law at 1 kHz from 15 cm off the reference. V = |e|^2 / 2 falls on every step outside the
+    band (|e1| > delta) with an unsaturated command, at the rate -e^T lambda e of eq (13), and
+    the loop converges."""
+    from wmr.trajectories import make_trajectory
+
+    traj, ctrl, dt, sub = make_trajectory(trajectory), make_controller(name), 1e-3, 10
+    ref = traj.sample(0.0)
+    heading = math.atan2(ref.vy, ref.vx)
+    pose = np.array([ref.x - 0.12 * math.cos(heading), ref.y - 0.12 * math.sin(heading) - 0.09, heading + 0.2])
+    v_prev, e_prev, outside, free = math.inf, None, 0, False
+    for k in range(int(30.0 / dt)):
+        t = k * dt
+        ref = traj.sample(t)
+        e = error_of(pose, np.array([ref.x, ref.y]))
+        v = 0.5 * float(e @ e)
+        if free and abs(e_prev[0]) > 0.01:  # type: ignore[index]
+            outside += 1
+            assert v < v_prev, (t, e, v, v_prev)
+            expected = -2.0 * float(e_prev @ e_prev)  # type: ignore[operator]
+            assert (v - v_prev) / dt == pytest.approx(expected, rel=0.05, abs=2e-6)
+        cmd = ctrl.step(t, Pose(*pose), ref)
+        free = not ctrl.status.saturated and k > 0  # the first step has no observer interval yet
+        for _ in range(sub):  # RK4 of the pose under the held command
+            h = dt / sub
+            k1 = pose_rate(pose[2], *cmd)
+            k2 = pose_rate(pose[2] + h / 2 * k1[2], *cmd)
+            k3 = pose_rate(pose[2] + h / 2 * k2[2], *cmd)
+            k4 = pose_rate(pose[2] + h * k3[2], *cmd)
+            pose = pose + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        v_prev, e_prev = v, e
+    assert outside > 1000  # most of the approach is outside the band
+    assert math.sqrt(2 * v_prev) < 2e-3  # and it converged
+
+
 # --- 2. observer on a virtual error plant ------------------------------------------------------
 
 

@@ -206,6 +206,7 @@ BAD_FILES = [
     ("sine-without-omega", "a.toml", "[tau_d_right]\nsines = [{ amplitude = 1.0 }]\n", ["tau_d_right", "omega"]),
     ("payload-without-add-kg", "a.json", '{"payload_changes": [{"t": 1.0}]}', ["payload_changes[0]", "add_kg"]),
     ("payload-not-a-list", "a.toml", "payload_changes = 5\n", ["payload_changes"]),
+    ("payload-before-start", "a.json", '{"payload_changes": [{"t": -1, "add_kg": 2}]}', ["payload_changes[0].t"]),
     ("bad-toml", "a.toml", "tau_d_right = \n", []),
     ("bad-json", "a.json", '{"tau_d_right": }', []),
     ("wrong-suffix", "a.yaml", "tau_d_right: 1\n", [".toml"]),

@@ -368,7 +368,10 @@ def run_campaign(
     """
     log = log or (lambda text: print(text, file=sys.stderr))
     check_campaign_dir(out, campaign, mode, force)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out {out}: cannot create it ({exc.strerror or exc})") from None
     with _locked(out):
         log(f"{len(campaign.runs)} {mode} runs from {campaign.source} -> {out}/")
         _clear_leftovers(out, log)

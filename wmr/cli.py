@@ -75,7 +75,13 @@ def add_experiment_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--load-kg", type=float, default=0.0, help="payload on the platform from the start, kg (default 0)")
     p.add_argument("--duration", type=float, default=120.0, help="simulated time, s (default 120)")
-    p.add_argument("--control-hz", type=float, default=100.0, help="outer-loop rate, Hz (default 100)")
+    p.add_argument(
+        "--control-hz",
+        type=float,
+        default=100.0,
+        help="outer-loop rate, Hz (default 100); each step falls on the nearest physics step, so a rate "
+        "that does not divide --physics-hz gives uneven steps (300 Hz at 1 kHz: 3 or 4 ms)",
+    )
     p.add_argument("--physics-hz", type=float, default=1000.0, help="plant integration rate, Hz (default 1000)")
     p.add_argument("--seed", type=int, default=0, help="seed of the pose noise (default 0)")
     p.add_argument("--settle", type=float, default=60.0, help="steady-state metrics from this time on, s (default 60)")
@@ -109,6 +115,7 @@ def cmd_experiment(a: argparse.Namespace) -> int:
     from wmr.experiment import json_ready, run_experiment
     from wmr.sim import resolve
 
+    _sigterm_as_interrupt()  # `kill`, `timeout` and `docker stop` end a run the way Ctrl-C does
     if a.live:
         from services.live_experiment import run_live
 

@@ -20,7 +20,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from wmr.errors import ConfigError, require_finite
+from wmr.errors import ConfigError, require_finite, require_non_negative
 
 
 @dataclass(frozen=True)
@@ -247,7 +247,9 @@ def profile_from_dict(data: Mapping[str, Any], source: str = "profile") -> Distu
     changes = []
     for i, ch in enumerate(_items(f"{source}: payload_changes", data.get("payload_changes", ()))):
         try:
-            t = require_finite(f"{source}: payload_changes[{i}].t", ch["t"])
+            t = require_non_negative(
+                f"{source}: payload_changes[{i}].t", require_finite(f"{source}: payload_changes[{i}].t", ch["t"])
+            )
             add = require_finite(f"{source}: payload_changes[{i}].add_kg", ch["add_kg"])
         except (KeyError, TypeError):
             raise ConfigError(f"{source}: payload_changes[{i}] needs t and add_kg") from None

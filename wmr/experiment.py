@@ -61,10 +61,15 @@ def staged_dir(out: Path, force: bool) -> Iterator[Path]:
     """
     check_out_dir(out, force)
     out = Path(os.path.abspath(out))  # "." or "a/.." would otherwise have no usable name or parent
-    out.parent.mkdir(parents=True, exist_ok=True)
+    made = [d for d in (out.parent, *out.parent.parents) if not d.exists()]  # deepest first
     tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+    except OSError as exc:
+        _remove_empty(made)
+        raise ConfigError(f"--out {out}: cannot create it ({exc.strerror or exc})") from None
     try:
         yield tmp
         if out.exists():
@@ -72,7 +77,14 @@ def staged_dir(out: Path, force: bool) -> Iterator[Path]:
         tmp.rename(out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        _remove_empty(made)  # a run that did not finish leaves no folder it made behind
         raise
+
+
+def _remove_empty(folders: list[Path]) -> None:
+    for d in folders:  # deepest first
+        with contextlib.suppress(OSError):
+            d.rmdir()
 
 
 def write_run_files(

@@ -13,6 +13,8 @@ import numpy as np
 
 from wmr.sim import COLUMNS, RunResult
 
+MAX_LOOPS = 10_000  #: per-loop figures are listed for at most this many loops
+
 
 def _rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(x * x))) if x.size else math.nan
@@ -60,16 +62,26 @@ def compute_metrics(run: RunResult, settle_s: float, wheel_speed_limit: float) -
         "steps": int(t.size),
     }
     if run.period and t.size and math.isfinite(sim_time):
-        # Whole loops only; a loop's figures cover [k T, (k + 1) T).
-        n_loops = int((sim_time + 1e-9) // run.period)
-        m["per_loop"] = [
-            {
-                "loop": k + 1,
-                "rms_error_m": _rms(e[(t >= k * run.period) & (t < (k + 1) * run.period)]),
-                "max_error_m": _max(e[(t >= k * run.period) & (t < (k + 1) * run.period)]),
-            }
-            for k in range(n_loops)
-        ]
+        # Whole loops only; a loop's figures cover [k T, (k + 1) T). A trajectory looping
+        # faster than the control rate has no loops worth listing (and could have billions).
+        loops = (sim_time + 1e-9) // run.period
+        n_loops = int(loops) if loops <= min(MAX_LOOPS, t.size) else 0
+        if n_loops:
+            loop = np.floor(t / run.period).astype(np.int64)
+            inside = (loop >= 0) & (loop < n_loops)
+            idx, err = loop[inside], e[inside]
+            count = np.bincount(idx, minlength=n_loops)
+            mean_sq = np.bincount(idx, weights=err * err, minlength=n_loops) / np.maximum(count, 1)
+            worst = np.full(n_loops, -np.inf)
+            np.maximum.at(worst, idx, err)
+            m["per_loop"] = [
+                {
+                    "loop": k + 1,
+                    "rms_error_m": float(np.sqrt(mean_sq[k])) if count[k] else math.nan,
+                    "max_error_m": float(worst[k]) if count[k] else math.nan,
+                }
+                for k in range(n_loops)
+            ]
     return m
 
 

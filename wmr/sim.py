@@ -110,6 +110,10 @@ class ExperimentConfig:
             )
         if self.control_hz > self.physics_hz:
             raise ConfigError(f"control_hz ({self.control_hz}) cannot exceed physics_hz ({self.physics_hz})")
+        if self.pose_latency_s >= self.duration:
+            raise ConfigError(
+                f"pose_latency_s ({self.pose_latency_s:g} s) must be shorter than the run ({self.duration:g} s)"
+            )
         if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
             raise ConfigError(f"seed must be a whole number >= 0, got {self.seed!r}")
         offset = self.initial_offset
