@@ -17,6 +17,7 @@ import asyncio
 import contextlib
 import itertools
 import json
+import logging
 import math
 import re
 import time
@@ -589,12 +590,17 @@ BAD_QUERIES = {
 N_BAD = 2000
 
 
+BAD_WHEELS = [b"garbage", b"{}", b'{"stamp": 1.0, "right": NaN}', b'{"stamp": 1.0, "left": "fast"}', b"[0, 0]"]
+
+
 async def test_bad_input_is_counted_and_the_service_keeps_answering(
-    zenoh_router: str, zenoh_client: zenoh.Session, cfg: ControllerConfig
+    zenoh_router: str, zenoh_client: zenoh.Session, cfg: ControllerConfig, caplog: pytest.LogCaptureFixture
 ) -> None:
+    caplog.set_level(logging.WARNING)
     async with service(zenoh_router, zenoh_client, cfg) as node:
         for i in range(N_BAD):
             zenoh_client.put(k("pose"), BAD_POSES[i % len(BAD_POSES)])
+            zenoh_client.put(k("wheels/state"), BAD_WHEELS[i % len(BAD_WHEELS)])
 
         def flood() -> dict[str, list[CommandReply]]:
             pending = {
@@ -612,10 +618,15 @@ async def test_bad_input_is_counted_and_the_service_keeps_answering(
             assert all(not r.ok and r.error.startswith("bad ") for r in got), suffix
             assert node.rejected[k(suffix)] == N_BAD, suffix
         for _ in range(50):
-            if node.rejected[k("pose")] >= N_BAD:
+            if node.rejected[k("pose")] >= N_BAD and node.rejected[k("wheels/state")] >= N_BAD:
                 break
             await asyncio.sleep(0.05)
         assert node.rejected[k("pose")] == N_BAD
+        assert node.rejected[k("wheels/state")] == N_BAD
+        # Each key's rejections are logged with the reason (the first few, then every 1000th).
+        for key in (k("pose"), k("wheels/state"), k("controller/start")):
+            logged = [r.getMessage() for r in caplog.records if f"rejected input on {key} " in r.getMessage()]
+            assert len(logged) >= 5 and all(m.split(": ", 2)[-1].strip() for m in logged), (key, logged[:2])
 
         # Still alive and tracking.
         bot = Bot(zenoh_client, *at_circle_start())

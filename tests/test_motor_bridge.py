@@ -314,6 +314,18 @@ def test_full_serial_path_tracks_estops_and_survives_an_unplug(
         states = tap.since("wheels/state", started + 1.0)
         assert states and all(s.command_source in ("command", "watchdog") for _, s in states[-50:])
 
+        # 2000 malformed commands on the bridge's input: each refused with a logged reason, the
+        # robot keeps tracking on the controller's real commands.
+        junk = [b"garbage", b"{}", b'{"stamp": 1.0, "right": NaN, "left": 0}', b'{"right": "fast"}', b"[1, 2]"]
+        for i in range(2000):
+            zenoh_client.put(keys.key(ROBOT, "wheels/cmd"), junk[i % len(junk)])
+        flooded = time.time()
+        tap.wait("controller/status", lambda s: s.state == "running" and e_norm(s) < 0.005, flooded + 1.0, 15,
+                 "still tracking after the junk")  # fmt: skip
+        log = (tmp_path / "bridge.log").read_text()
+        assert f"rejected input on {keys.key(ROBOT, 'wheels/cmd')} (2000 so far)" in log, log[-2000:]
+        assert all(proc.poll() is None for proc in procs)
+
         # e-stop from zenoh reaches the wheels within one command period (20 ms at 50 Hz)
         asked = time.time()
         assert ask("controller/estop", Empty()).ok
