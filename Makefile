@@ -31,6 +31,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/bench_core.py
 	$(BIN)/python bench/bench_live.py
 	$(BIN)/python bench/bench_serial.py
+	$(BIN)/python bench/bench_serial_loop.py
 	$(BIN)/python bench/bench_vision.py
 	$(BIN)/python bench/bench_dashboard.py
 
