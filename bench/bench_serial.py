@@ -200,6 +200,8 @@ def main() -> int:
         f"  SET_SPEED -> FEEDBACK  p50 {ck['p50_ms']:.3f} ms  p99 {ck['p99_ms']:.3f} ms   "  # type: ignore[index]
         "(waits for the 100 Hz feedback slot)"
     )
+    print("  (a pty has no baud rate: on a 115200-baud wire add 10 bits per byte, e.g. 2.1 ms for a PING")
+    print("   and its PONG (24 bytes), 4.2 ms for a 48-byte FEEDBACK; the budget is in docs/serial-protocol.md)")
     h, e = parsers["host"], parsers["emulator"]
     print(f"parsers, {parsers['bytes']} random and corrupted bytes ({parsers['damaged_frames']} damaged frames, "
           f"{parsers['good_frames']} good):")  # fmt: skip
