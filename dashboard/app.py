@@ -42,7 +42,6 @@ import html
 import inspect
 import logging
 import math
-import os
 import tempfile
 import time
 from collections.abc import Callable, Coroutine
@@ -52,8 +51,9 @@ from typing import Any
 
 import numpy as np
 
+from dashboard.config import DashboardConfig, add_config_args, config_from
 from dashboard.state import SERVICES, DashboardState, LoadTest, sample_path
-from services.runtime import Node, add_zenoh_args, query, run_service, zenoh_settings_from_args
+from services.runtime import Node, add_zenoh_args, load_config_file, query, run_service, zenoh_settings_from_args
 from wmr import keys
 from wmr.controllers import CONTROLLERS
 from wmr.disturbances import BUILTIN_PROFILES
@@ -106,31 +106,6 @@ def gain_fields(controller: str) -> dict[str, float]:
             continue
         out[f.name] = float(f.default)
     return out
-
-
-@dataclass(frozen=True)
-class DashboardConfig:
-    host: str = "127.0.0.1"
-    port: int = 8080
-    render_hz: float = 15.0  #: chart and status updates per second sent to the browsers
-    scene_hz: float = 2.0  #: 3D scene updates per second (each one is a WebGL render in every tab)
-    scene_hold_s: float = 0.5  #: no scene updates for this long after a command button is pressed
-    window_s: float = 20.0  #: initial chart window
-    chart_points: int = 240  #: points per chart series (the data are resampled to this)
-    trail_s: float = 20.0  #: length of the robot's trail in the scene
-    runs_dir: Path = Path("runs/dashboard")  #: where load tests write their folders
-
-    def __post_init__(self) -> None:
-        if not 1.0 <= self.render_hz <= 60.0:
-            raise ConfigError(f"--render-hz must be within 1..60, got {self.render_hz}")
-        if not 1 <= self.port <= 65535:
-            raise ConfigError(f"--port must be within 1..65535, got {self.port}")
-        if not 0.5 <= self.scene_hz <= 60.0:
-            raise ConfigError(f"--scene-hz must be within 0.5..60, got {self.scene_hz}")
-        if not 0.0 <= self.scene_hold_s <= 5.0:
-            raise ConfigError(f"--scene-hold must be within 0..5 s, got {self.scene_hold_s}")
-        if not 20 <= self.chart_points <= 5000:
-            raise ConfigError(f"--chart-points must be within 20..5000, got {self.chart_points}")
 
 
 @dataclass(frozen=True)
@@ -981,37 +956,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="wmr dashboard",
         description="The web dashboard (viser): scene, charts, commands and load tests, over zenoh only.",
-        epilog="example:\n  wmr dashboard --robot sim --connect tcp/127.0.0.1:7447 --port 8080\n"
+        epilog="settings come from --config FILE (TOML; keys are the flags without dashes, at the top level\n"
+        "or in a [dashboard] table), then WMR_DASHBOARD_<KEY> environment variables, then the flags.\n\n"
+        "example:\n  wmr dashboard --robot sim --connect tcp/127.0.0.1:7447 --port 8080\n"
         "then open http://127.0.0.1:8080 (use --host 0.0.0.0 to share it on the network)",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_zenoh_args(p)
-    d = DashboardConfig()
-    p.add_argument(
-        "--host", default=os.environ.get("WMR_DASHBOARD_HOST", d.host), help="address to bind (default %(default)s)"
-    )
-    p.add_argument(
-        "--port",
-        type=int,
-        default=int(os.environ.get("WMR_DASHBOARD_PORT", d.port)),
-        help="HTTP port (default %(default)s)",
-    )
-    p.add_argument("--render-hz", type=float, default=d.render_hz, help="page updates per second (default %(default)s)")
-    p.add_argument(
-        "--scene-hz", type=float, default=d.scene_hz, help="3D scene updates per second (default %(default)s)"
-    )
-    p.add_argument(
-        "--scene-hold",
-        type=float,
-        default=d.scene_hold_s,
-        help="seconds without scene updates after a command button is pressed, so that its outcome "
-        "shows at once in a browser without a GPU (default %(default)s)",
-    )
-    p.add_argument("--window", type=float, default=d.window_s, help="initial chart window, s (default %(default)s)")
-    p.add_argument(
-        "--chart-points", type=int, default=d.chart_points, help="points per chart series (default %(default)s)"
-    )
-    p.add_argument("--runs-dir", default=str(d.runs_dir), help="folder for load-test results (default %(default)s)")
+    add_config_args(p)
     return p
 
 
@@ -1019,18 +971,7 @@ def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     if not isinstance(logging.getLevelName(str(a.log_level).upper()), int):
         raise ConfigError(f"--log-level must be DEBUG, INFO, WARNING or ERROR, got {a.log_level!r}")
-    if not 5.0 <= a.window <= 120.0:
-        raise ConfigError(f"--window must be within 5..120 s, got {a.window}")
-    cfg = DashboardConfig(
-        host=a.host,
-        port=a.port,
-        render_hz=a.render_hz,
-        scene_hz=a.scene_hz,
-        scene_hold_s=a.scene_hold,
-        window_s=a.window,
-        chart_points=a.chart_points,
-        runs_dir=Path(a.runs_dir),
-    )
+    cfg = config_from(a, load_config_file(a.config))
     settings = zenoh_settings_from_args(a)
 
     async def body(node: Node) -> None:

@@ -37,7 +37,6 @@ from wmr.errors import ConfigError
 SIM_STACK: tuple[str, ...] = ("simulator", "camera-sim", "vision", "motor_bridge", "controller")
 #: What `wmr up` starts by default: the stack and the web dashboard.
 DEFAULT_SERVICES: tuple[str, ...] = (*SIM_STACK, "dashboard")
-DASHBOARD_URL = "http://127.0.0.1:8080"
 
 
 def _die_with_parent(parent: int) -> Callable[[], None] | None:
@@ -112,6 +111,7 @@ class Supervisor:
         log_dir.mkdir(parents=True, exist_ok=True)
         names = [s.strip() for s in args.services.split(",") if s.strip()]
         self.children: dict[str, Child] = {}
+        self.dashboard_url = ""  #: where the dashboard serves (from its config file and env), if it runs
         serial = "simulator" in names and "motor_bridge" in names
         #: where the simulator's emulated MCU puts a symlink to its pty, for the bridge
         self.pty_link = (log_dir / f"{self.robot}.mcu-pty").resolve()
@@ -125,8 +125,16 @@ class Supervisor:
                 argv += ["--pose-hz", "0"]  # poses come from camera-sim's frames through vision
             elif name == "vision":
                 argv += ["--source", f"zenoh:{keys.PREFIX}/{self.robot}/camera/frame"]
-            if args.config_dir and (Path(args.config_dir) / f"{name}.toml").exists():
-                argv += ["--config", str(Path(args.config_dir) / f"{name}.toml")]
+            config = Path(args.config_dir) / f"{name}.toml" if args.config_dir else None
+            if config is not None and config.exists():
+                argv += ["--config", str(config)]
+            else:
+                config = None
+            if name == "dashboard":
+                from dashboard.config import load
+
+                # What the dashboard will read (file, then env): a bad file is an error now, not a crash loop.
+                self.dashboard_url = load(config).url
             self.children[name] = Child(name, argv, log_dir / f"{name}.log")
         self.status_text = ""
 
@@ -172,7 +180,8 @@ class Supervisor:
     def draw(self) -> bool:
         return not self.args.no_status and sys.stdout.isatty()
 
-    def status_lines(self) -> list[str]:
+    def status_lines(self, uptime: bool = True) -> list[str]:
+        """One line per service: state, pid, uptime (s; left out unless ``uptime``), restarts."""
         now = time.monotonic()
         lines = []
         for c in self.children.values():
@@ -180,20 +189,33 @@ class Supervisor:
             state = "alive" if c.alive else ("starting" if running else "down")
             up = f"{now - c.started:6.0f} s" if running else "     - "
             pid = c.proc.pid if running and c.proc else "-"
-            lines.append(f"  {c.name:12s} {state:9s} pid {pid!s:>7s}  up {up}  restarts {c.restarts}")
+            up_text = f"  up {up}" if uptime else ""
+            lines.append(f"  {c.name:12s} {state:9s} pid {pid!s:>7s}{up_text}  restarts {c.restarts}")
         return lines
 
+    def status_changes(self, last: dict[str, str]) -> list[str]:
+        """The status lines (without uptime) of the services whose line differs from ``last``
+        (name -> line), which is updated: for output that is not a terminal, a log."""
+        changed = []
+        for name, line in zip(self.children, self.status_lines(uptime=False), strict=True):
+            if last.get(name) != line:
+                last[name] = line
+                changed.append(line)
+        return changed
+
     async def show_status(self) -> None:
-        last = ""
+        """Redraw the status lines in place every 0.5 s on a terminal; elsewhere (a pipe, a
+        file) print a service's line only when its state, pid or restart count changes."""
+        last: dict[str, str] = {}
         while not self.stopping:
-            lines = self.status_lines()
-            text = "\n".join(lines)
             if self.draw:
-                sys.stdout.write("\x1b[J" + text + "\n" + f"\x1b[{len(lines)}A")
+                lines = self.status_lines()
+                sys.stdout.write("\x1b[J" + "\n".join(lines) + "\n" + f"\x1b[{len(lines)}A")
                 sys.stdout.flush()
-            elif text != last and not self.args.no_status:
-                print(text, flush=True)
-            last = text
+            elif not self.args.no_status:
+                changed = self.status_changes(last)
+                if changed:
+                    print("\n".join(changed), flush=True)
             await asyncio.sleep(0.5)
 
     async def stop_all(self, grace: float = 5.0) -> None:
@@ -226,8 +248,8 @@ class Supervisor:
 
         sub = router.liveliness().declare_subscriber(keys.alive_key(self.robot, "*"), on_alive, history=True)
         print(f"zenoh router on {self.endpoint}; robot {self.robot!r}; logs in {self.args.log_dir}/")
-        if "dashboard" in self.children:
-            print(f"dashboard: {DASHBOARD_URL}")
+        if self.dashboard_url:
+            print(f"dashboard: {self.dashboard_url}")
         print("`wmr status` shows the same from another terminal; Ctrl-C stops everything.")
         tasks = [asyncio.ensure_future(self.watch(c)) for c in self.children.values()]
         status = asyncio.ensure_future(self.show_status())

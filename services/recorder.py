@@ -7,10 +7,16 @@ is in :data:`wmr.keys.KEYS`; other keys get no schema (id 0). ``log_time`` is th
 ``publish_time`` the message's own ``stamp`` when it has one (both ns since the epoch).
 
 Durability: zenoh's callback threads only queue ``(key, receive time, payload)``; one writer
-thread writes the file. It closes the chunk in progress, flushes and fsyncs at least every
-:data:`FLUSH_INTERVAL_S`, so a ``kill -9`` loses at most the last second. A normal stop
-(Ctrl-C, SIGTERM, ``--duration``) and any exception finish the file (summary and footer).
-:func:`read_mcap` also reads a file cut short by a kill (no summary, no footer).
+thread writes the file. At least every :data:`FLUSH_INTERVAL_S` it closes the chunk in progress
+and writes it, in one call, where the previous sync ended, followed by a trailer (DataEnd, a
+Footer without summary, magic), then fsyncs (:class:`_SyncedStream`). So the file on disk is a
+complete, unindexed MCAP after every sync: a ``kill -9`` loses at most the last second and
+what is left opens with ``mcap.reader.make_reader``, Foxglove/Lichtblick and PlotJuggler (read
+linearly, for want of a summary). A normal stop (Ctrl-C, SIGTERM, ``--duration``) and any
+exception finish the file with summary and indexes in place of the trailer.
+:func:`read_mcap` also reads a file cut short in the middle of a record (an older recorder's,
+or a power loss), and ``wmr record --recover IN OUT`` (:func:`recover`) rewrites any of these
+into a finished, indexed MCAP.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ import argparse
 import asyncio
 import contextlib
 import importlib.util
+import itertools
 import json
 import logging
 import os
@@ -33,8 +40,9 @@ from typing import IO, Any, cast
 
 import msgspec
 import zenoh
+from mcap.data_stream import RecordBuilder
 from mcap.exceptions import EndOfFile, InvalidMagic
-from mcap.records import Channel, Message
+from mcap.records import Attachment, Channel, DataEnd, Footer, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
@@ -45,8 +53,9 @@ from wmr.errors import ConfigError, require_positive
 
 log = logging.getLogger("wmr")
 
-FLUSH_INTERVAL_S = 0.5  #: chunk close + flush + fsync at least this often (kill -9 loses less)
+FLUSH_INTERVAL_S = 0.5  #: chunk close + write + fsync at least this often, s (kill -9 loses less)
 CHUNK_SIZE = 1024 * 1024  #: a chunk is also closed when it grows past this many bytes
+COMMIT_BYTES = 8 * CHUNK_SIZE  #: closed chunks are also written (and fsynced) once this many bytes wait
 QUEUE_LIMIT = 200_000  #: samples waiting for the writer; beyond this they are dropped (and counted)
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -111,6 +120,64 @@ def _compression() -> CompressionType:
 _WAKE = None  #: queued by close() to wake the writer
 
 
+def _trailer() -> bytes:
+    """DataEnd (no data CRC), a Footer saying "no summary", and the closing magic."""
+    b = RecordBuilder()
+    DataEnd(data_section_crc=0).write(b)
+    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(b)
+    return bytes(b.end()) + MCAP_MAGIC
+
+
+TRAILER = _trailer()
+
+
+class _SyncedStream:
+    """The stream the mcap Writer writes to: bytes stay in memory until :meth:`commit` writes
+    them to the file in one call at the end of what was committed before, over the previous
+    trailer, and (unless ``finished``) a new trailer after them, then fsyncs.
+
+    The file therefore only ever grows from one complete MCAP to the next (a kill during that
+    one write call, microseconds every half second, leaves a cut file that :func:`read_mcap`
+    and :func:`recover` still read); ``tell`` is the offset in the file the Writer's indexes need.
+    """
+
+    def __init__(self, f: IO[bytes]) -> None:
+        self._fd = f.fileno()
+        self._pending: list[bytes] = []
+        self._pending_len = 0
+        self._committed = 0  #: bytes of the file before its trailer
+
+    def write(self, data: bytes) -> int:
+        self._pending.append(bytes(data))
+        self._pending_len += len(data)
+        return len(data)
+
+    def tell(self) -> int:
+        return self._committed + self._pending_len
+
+    @property
+    def pending(self) -> int:
+        """Bytes written by the Writer and not yet to the file."""
+        return self._pending_len
+
+    def flush(self) -> None:
+        """Nothing: only :meth:`commit` writes to the file."""
+
+    def commit(self, finished: bool = False) -> None:
+        """Write what is pending (and a trailer unless ``finished``) to the file and fsync it."""
+        data = b"".join(self._pending) + (b"" if finished else TRAILER)
+        view, at = memoryview(data), self._committed
+        while view:  # one call unless the kernel writes less (more than 2 GB, or a signal)
+            n = os.pwrite(self._fd, view, at)
+            view, at = view[n:], at + n
+        self._committed += self._pending_len
+        self._pending.clear()
+        self._pending_len = 0
+        if finished:
+            os.ftruncate(self._fd, self._committed)  # no-op: a summary is longer than TRAILER
+        os.fsync(self._fd)
+
+
 class Recorder:
     """Record every key under ``wmr/<robot>/**`` of the sessions it is attached to::
 
@@ -141,10 +208,11 @@ class Recorder:
             raise ConfigError(f"{self.path} already exists (refusing to overwrite a recording; use --force)")
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 - closed by the writer thread
+            self._file: IO[bytes] = open(self.path, "wb", buffering=0)  # noqa: SIM115 - closed by the writer thread
         except OSError as exc:
             raise ConfigError(f"cannot write {self.path}: {exc.strerror}") from None
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=_compression())
+        self._stream = _SyncedStream(self._file)
+        self._writer = Writer(cast(Any, self._stream), chunk_size=chunk_size, compression=_compression())
         self._queue: queue.Queue[tuple[str, int, bytes] | None] = queue.Queue(QUEUE_LIMIT)
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
@@ -249,6 +317,8 @@ class Recorder:
                     item = _WAKE
                 if item is not _WAKE:
                     self._write(*item)
+                    if self._stream.pending > COMMIT_BYTES:  # camera frames: bound the memory held
+                        self._stream.commit()  # whole records only: the Writer writes no half one
                 elif self._stopping.is_set() and self._queue.empty():
                     break
                 if time.monotonic() >= next_sync:
@@ -293,15 +363,14 @@ class Recorder:
         return int(self._writer.register_channel(topic, "json", schema_id))
 
     def _sync(self) -> None:
-        self._writer.flush()  # closes the chunk in progress and flushes the stream
-        os.fsync(self._file.fileno())
+        self._writer.flush()  # closes the chunk in progress (into the stream's memory)
+        self._stream.commit()
         self._dirty = False
 
     def _finish(self) -> None:
         try:
             self._writer.finish()
-            self._file.flush()
-            os.fsync(self._file.fileno())
+            self._stream.commit(finished=True)
         except BaseException as exc:
             if self._error is None:
                 self._error = exc
@@ -314,38 +383,55 @@ class Recorder:
 
 
 class _ExactReader:
-    """A file whose short read raises EndOfFile: the stream reader then stops at a cut."""
+    """A file whose short read raises EndOfFile: the stream reader then stops at a cut.
+
+    A read longer than what is left of the file is a cut too (a record's length field written
+    but not the record), and is refused before any memory is allocated for it.
+    """
 
     def __init__(self, f: IO[bytes]) -> None:
         self._f = f
+        self._size = os.fstat(f.fileno()).st_size
 
     def read(self, n: int = -1) -> bytes:
+        if n > 0 and n > self._size - self._f.tell():
+            raise EndOfFile()
         data = self._f.read(n)
         if n > 0 and len(data) < n:
             raise EndOfFile()
         return data
 
 
+McapRecord = Header | Schema | Channel | Message | Metadata | Attachment
+
+
 class McapFile:
     """Sequential reading of an MCAP file, finished or cut short (``truncated`` tells which,
-    once :meth:`messages` has run to the end). Errors are ConfigErrors naming the file."""
+    once :meth:`records` or :meth:`messages` has run to the end). Errors are ConfigErrors
+    naming the file; with ``keep_going`` a damaged record ends the reading instead, as a cut
+    does (``damage`` then says what was wrong and where)."""
 
-    def __init__(self, path: str | os.PathLike[str]) -> None:
+    def __init__(self, path: str | os.PathLike[str], keep_going: bool = False) -> None:
         self.path = Path(path)
+        self.keep_going = keep_going
         self.truncated = False
+        self.damage = ""
 
-    def messages(self) -> Iterator[tuple[Channel, Message]]:
-        """(channel, message) records in file order."""
+    def records(self) -> Iterator[McapRecord]:
+        """Header, Schema, Channel, Message, Metadata and Attachment records in file order
+        (the records inside chunks included; indexes and summary left out)."""
         self.truncated = False
+        self.damage = ""
         try:
             f = open(self.path, "rb")  # noqa: SIM115 - closed below, also when the caller stops early
         except OSError as exc:
             raise ConfigError(f"cannot read {self.path}: {exc.strerror}") from None
-        channels: dict[int, Channel] = {}
         try:
-            reader = StreamReader(cast(Any, _ExactReader(f)), validate_crcs=True)
+            exact = _ExactReader(f)
+            reader = StreamReader(cast(Any, exact), validate_crcs=True, record_size_limit=None)
             records = reader.records
             while True:
+                at = f.tell()
                 try:
                     record = next(records)
                 except StopIteration:
@@ -356,24 +442,114 @@ class McapFile:
                 except InvalidMagic:
                     raise ConfigError(f"{self.path} is not an MCAP file") from None
                 except Exception as exc:  # struct.error, CRC, zstd, unicode ...: a damaged file
-                    raise ConfigError(f"{self.path}: corrupt MCAP ({type(exc).__name__}: {exc})") from None
-                if isinstance(record, Channel):
-                    channels[record.id] = record
-                elif isinstance(record, Message):
-                    channel = channels.get(record.channel_id)
-                    if channel is not None:
-                        yield channel, record
+                    if not self.keep_going or at == 0:
+                        raise ConfigError(f"{self.path}: corrupt MCAP ({type(exc).__name__}: {exc})") from None
+                    self.truncated = True
+                    self.damage = f"damaged record near byte {at} ({type(exc).__name__}: {exc})"
+                    return
+                if isinstance(record, (Header, Schema, Channel, Message, Metadata, Attachment)):
+                    yield record
         finally:
             f.close()
+
+    def messages(self) -> Iterator[tuple[Channel, Message]]:
+        """(channel, message) records in file order."""
+        channels: dict[int, Channel] = {}
+        for record in self.records():
+            if isinstance(record, Channel):
+                channels[record.id] = record
+            elif isinstance(record, Message):
+                channel = channels.get(record.channel_id)
+                if channel is not None:
+                    yield channel, record
 
 
 def read_mcap(path: str | os.PathLike[str]) -> list[tuple[str, int, bytes]]:
     """Every message of an MCAP file as (topic, log_time ns, payload), in file order.
 
-    A file cut short (kill -9: no summary, no footer, maybe half a record) yields the
-    messages before the cut. Not an MCAP file or corrupt -> ConfigError.
+    A file cut short (kill -9 mid-write: no summary, no footer, maybe half a record) yields
+    the messages before the cut. Not an MCAP file or corrupt -> ConfigError.
     """
     return [(ch.topic, msg.log_time, msg.data) for ch, msg in McapFile(path).messages()]
+
+
+class Recovered(msgspec.Struct, frozen=True):
+    """What :func:`recover` wrote."""
+
+    messages: int
+    channels: int
+    truncated: bool  #: the input was cut short (or damaged) rather than finished
+    damage: str = ""  #: the damaged record the input was read up to, if any
+    orphans: int = 0  #: messages left out because their channel record was lost
+
+
+def recover(src: str | os.PathLike[str], dst: str | os.PathLike[str], *, overwrite: bool = False) -> Recovered:
+    """Rewrite the MCAP file ``src`` -- finished, cut short by a kill, or damaged after some
+    point -- into a finished, indexed MCAP ``dst`` (summary, chunk indexes, statistics) with
+    every schema, channel, message, metadata and attachment read before the cut or damage.
+
+    ``dst`` appears complete or not at all (written to a temporary file, then renamed).
+    Raises ConfigError if ``src`` cannot be read or is not an MCAP file, if ``dst`` exists
+    (unless ``overwrite``) or is ``src``.
+    """
+    src_path, dst_path = Path(src), Path(dst)
+    if dst_path.exists():
+        if src_path.exists() and os.path.samefile(src_path, dst_path):
+            raise ConfigError(f"--recover: the output {dst_path} is the input; write to another file")
+        if not overwrite:
+            raise ConfigError(f"{dst_path} already exists (refusing to overwrite a recording; use --force)")
+    mf = McapFile(src_path, keep_going=True)
+    records = mf.records()
+    first = next(records, None)  # not an MCAP file or unreadable: an error before dst is created
+    header = first if isinstance(first, Header) else Header(profile="", library="")
+    tmp = dst_path.with_name(f".{dst_path.name}.{os.getpid()}.partial")
+    schemas: dict[int, int] = {}
+    channels: dict[int, int] = {}
+    messages = orphans = 0
+    try:
+        dst_path.parent.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "wb") as f:
+            w = Writer(f, chunk_size=CHUNK_SIZE, compression=_compression())
+            w.start(profile=header.profile, library=header.library or f"wmr-dob {__version__} (recovered)")
+            rest = records if first is header else itertools.chain([first] if first else [], records)
+            for r in rest:
+                if isinstance(r, Schema):
+                    if r.id not in schemas and r.id != 0:
+                        schemas[r.id] = w.register_schema(r.name, r.encoding, r.data)
+                elif isinstance(r, Channel):
+                    if r.id not in channels:
+                        channels[r.id] = w.register_channel(
+                            r.topic, r.message_encoding, schemas.get(r.schema_id, 0), dict(r.metadata)
+                        )
+                elif isinstance(r, Message):
+                    channel = channels.get(r.channel_id)
+                    if channel is None:
+                        orphans += 1
+                        continue
+                    w.add_message(channel, r.log_time, r.data, r.publish_time, r.sequence)
+                    messages += 1
+                elif isinstance(r, Metadata):
+                    w.add_metadata(r.name, dict(r.metadata))
+                elif isinstance(r, Attachment):
+                    w.add_attachment(r.create_time, r.log_time, r.name, r.media_type, r.data)
+            w.finish()
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, dst_path)
+    except OSError as exc:
+        raise ConfigError(f"cannot write {dst_path}: {exc.strerror}") from None
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+    return Recovered(messages, len(channels), mf.truncated, mf.damage, orphans)
+
+
+def format_recovered(src: str | os.PathLike[str], dst: str | os.PathLike[str], r: Recovered) -> str:
+    how = "finished" if not r.truncated else (f"read up to a {r.damage}" if r.damage else "cut short")
+    text = f"recovered {dst}: {r.messages} messages on {r.channels} channels from {src} ({how})"
+    if r.orphans:
+        text += f"; {r.orphans} messages left out (their channel record was lost)"
+    return text
 
 
 # --- wmr record ------------------------------------------------------------------------------
@@ -382,9 +558,11 @@ EPILOG = """\
 examples:
   wmr record --out runs/lab1.mcap                      # robot "sim" (or $WMR_ROBOT) until Ctrl-C
   wmr record --out r.mcap --robot bot1 --duration 60 --connect tcp/192.168.1.10:7447
+  wmr record --recover killed.mcap fixed.mcap          # a cut recording -> finished, indexed
 
 Open the file in Foxglove/Lichtblick or PlotJuggler, or read it with the mcap library.
-The file is fsynced every 0.5 s: a crash or kill -9 loses at most the last second.
+The file is a complete MCAP again every 0.5 s: a crash or kill -9 loses at most the last
+second, and what is left opens as it is (without an index: --recover adds one).
 """
 
 
@@ -395,9 +573,16 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--out", required=True, metavar="FILE.mcap", help="output MCAP file (must not exist unless --force)")
+    p.add_argument("--out", metavar="FILE.mcap", help="output MCAP file (must not exist unless --force)")
+    p.add_argument(
+        "--recover",
+        nargs=2,
+        metavar=("IN.mcap", "OUT.mcap"),
+        help="do not record: rewrite IN (cut short by a crash or kill -9, or damaged after some point) into a "
+        "finished, indexed OUT with every message before the cut, and exit",
+    )
     p.add_argument("--duration", type=float, metavar="S", help="stop after this many seconds (default: until Ctrl-C)")
-    p.add_argument("--force", action="store_true", help="replace an existing output file")
+    p.add_argument("--force", action="store_true", help="replace an existing output file (--out or OUT)")
     p.add_argument("--frames", action="store_true", help="also record camera frames (about 30 MB/s raw)")
     add_zenoh_args(p)
     return p
@@ -420,7 +605,16 @@ def zenoh_error(exc: Exception) -> ConfigError:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    a = build_parser().parse_args(argv)
+    p = build_parser()
+    a = p.parse_args(argv)
+    if a.recover is not None:
+        if a.out is not None or a.duration is not None:
+            p.error("--recover takes no --out or --duration (OUT is its second argument)")
+        src, dst = a.recover
+        print(format_recovered(src, dst, recover(src, dst, overwrite=a.force)), flush=True)
+        return 0
+    if a.out is None:
+        p.error("--out FILE.mcap is required (or --recover IN.mcap OUT.mcap)")
     duration = None if a.duration is None else require_positive("--duration", a.duration)
     settings = zenoh_settings_from_args(a)
     zenoh_config(settings)  # a bad zenoh config file is a one-line error before the file is created

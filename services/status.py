@@ -1,8 +1,9 @@
 """``wmr status``: which services are alive and what the robot is doing, from another terminal.
 
 Asks zenoh for the liveliness tokens under ``wmr/<robot>/alive/`` and listens for a moment to
-the controller's status and the wheels. Exit status 0 when every expected service is alive,
-1 otherwise, so scripts and health checks can use it.
+the controller's status and the wheels. Exit status 0 when every expected service (by default
+what ``wmr up`` starts, the dashboard included; ``--expect`` for another set) is alive, 1
+otherwise, so scripts and health checks can use it.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from typing import Any
 import msgspec
 import zenoh
 
-from services.launcher import SIM_STACK
+from services.launcher import DEFAULT_SERVICES
 from services.runtime import DEFAULT_ROUTER, ZenohSettings, zenoh_config
 from wmr import keys
 from wmr.messages import ControllerStatus, Message, WheelCommand, WheelState, decode
@@ -27,7 +28,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="wmr status", description="Show the services and the robot's state.")
     p.add_argument("--robot", default=os.environ.get("WMR_ROBOT", "sim"))
     p.add_argument("--connect", default=os.environ.get("WMR_CONNECT", DEFAULT_ROUTER), help="router endpoint")
-    p.add_argument("--expect", default=",".join(SIM_STACK), help="services that should be alive")
+    p.add_argument(
+        "--expect",
+        default=",".join(DEFAULT_SERVICES),
+        help="comma-separated services that should be alive (default: what `wmr up` starts, %(default)s)",
+    )
     p.add_argument("--listen-s", type=float, default=0.6, help="how long to listen for state, s")
     p.add_argument("--watch", action="store_true", help="refresh every second until Ctrl-C")
     return p

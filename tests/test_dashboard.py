@@ -6,8 +6,13 @@ from __future__ import annotations
 
 import asyncio
 import math
+import os
+import re
+import subprocess
+import sys
 import time
 import urllib.request
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -19,6 +24,7 @@ from dashboard.app import Dashboard, DashboardConfig, Ui, dashboard, gain_fields
 from dashboard.state import DashboardState, LoopStats, Ring, rate_hz, resample, sample_path, tidy, time_grid
 from services.runtime import ZenohSettings, serve
 from wmr import keys
+from wmr.errors import ConfigError
 from wmr.messages import (
     CommandReply,
     ControllerStatus,
@@ -348,3 +354,74 @@ def test_a_replys_state_shows_until_a_newer_status_arrives() -> None:
     s.on_status(ControllerStatus(stamp=100.4, seq=2, state="running"))
     s.note_reply("controller/start", CommandReply(ok=False, error="no"), now=100.5)
     assert s.controller_state(100.6) == "running"  # a refused command changes nothing
+
+
+# --- settings: --config FILE, then env, then flags -------------------------------------------
+
+
+def test_config_file_then_env_then_flags(tmp_path: Path) -> None:
+    from dashboard.app import build_parser
+    from dashboard.config import config_from, load
+
+    assert config_from(None, {}, {}) == DashboardConfig()
+    file = {"port": 9001, "render_hz": 5, "runs-dir": "~/dash", "window": 30, "scene_hold": 0.2}
+    cfg = config_from(None, file, {})
+    assert (cfg.port, cfg.render_hz, cfg.window_s, cfg.scene_hold_s) == (9001, 5.0, 30.0, 0.2)
+    assert cfg.runs_dir == Path("~/dash").expanduser()
+    assert config_from(None, {"dashboard": {"port": 9002}}, {}).port == 9002  # or in a [dashboard] table
+    env = {"WMR_DASHBOARD_PORT": "9003", "WMR_DASHBOARD_HOST": "0.0.0.0"}
+    cfg = config_from(None, file, env)
+    assert (cfg.port, cfg.host, cfg.render_hz, cfg.url) == (9003, "0.0.0.0", 5.0, "http://127.0.0.1:9003")
+    args = build_parser().parse_args(["--port", "9004", "--chart-points", "100"])
+    cfg = config_from(args, file, env)
+    assert (cfg.port, cfg.chart_points, cfg.render_hz) == (9004, 100, 5.0)
+    assert config_from(None, {"host": "::1"}, {}).url == "http://[::1]:8080"
+
+    toml = tmp_path / "dashboard.toml"
+    toml.write_text('port = 9005\nhost = "127.0.0.2"\n')
+    assert load(toml, {}).url == "http://127.0.0.2:9005"
+    assert load(None, {"WMR_DASHBOARD_CONFIG": str(toml)}).port == 9005  # what --config defaults to
+    for text, needle in [
+        ("bogus = 1", "unknown key(s) 'bogus'"),
+        ("port = 8080.5", "port (config file) must be an integer"),
+        ("port = true", "port (config file) must be an integer"),
+        ("port = 70000", "--port must be within 1..65535"),
+        ('render_hz = "fast"', "render_hz (config file) must be a number"),
+        ("window = 1", "--window must be within 5..120"),
+        ("runs_dir = 3", "runs_dir (config file) must be a non-empty string"),
+        ("port = ", "config file"),
+    ]:
+        toml.write_text(text + "\n")
+        with pytest.raises(ConfigError, match=re.escape(needle)):
+            load(toml, {})
+    with pytest.raises(ConfigError, match="WMR_DASHBOARD_PORT"):
+        config_from(None, {}, {"WMR_DASHBOARD_PORT": "eighty"})
+    with pytest.raises(ConfigError, match=r"(?i)no such file"):
+        load(tmp_path / "missing.toml", {})
+
+
+def test_the_dashboard_serves_on_the_port_of_its_config_file(zenoh_router: str, tmp_path: Path) -> None:
+    port = free_port()
+    (tmp_path / "dashboard.toml").write_text(f"# wmr dashboard --config dashboard.toml\nport = {port}\nrender_hz = 2\n")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("WMR_DASHBOARD_")}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "wmr", "dashboard", "--robot", "dash-cfg", "--connect", zenoh_router,
+         "--config", "dashboard.toml", "--runs-dir", str(tmp_path / "runs")],
+        cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 30
+        page = b""
+        while not page:
+            assert proc.poll() is None, proc.communicate()[0]
+            assert time.monotonic() < deadline, "the dashboard never answered on its configured port"
+            try:
+                page = urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=2).read()
+            except OSError:
+                time.sleep(0.2)
+        assert b"<html" in page[:200].lower()
+    finally:
+        proc.terminate()
+        out, _ = proc.communicate(timeout=20)
+    assert proc.returncode == 0, out  # a clean stop on SIGTERM
+    assert "was taken" not in out, out  # the configured port itself, not viser's fallback

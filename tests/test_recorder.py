@@ -17,7 +17,8 @@ from conftest import WmrRunner, popen_wmr, wmr_command
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from services.recorder import MCAP_MAGIC, Recorder, read_mcap
+from services import recorder
+from services.recorder import MCAP_MAGIC, Recorder, read_mcap, recover
 from services.runtime import Node, ZenohSettings, zenoh_config
 from wmr.errors import ConfigError
 from wmr.messages import ControllerStatus, Message, Pose, WheelState, decode, encode
@@ -164,6 +165,19 @@ def test_read_mcap_stops_cleanly_at_any_cut_and_rejects_damage(tmp_path: Path) -
         assert got == payloads[: len(got)], n
     cut.write_bytes(data[: len(data) // 2])
     assert 10 <= len(read_mcap(cut)) < 60
+    for n in (len(data) // 3, len(data) // 2, len(data) - 1, len(data)):  # cut mid-record, and finished
+        cut.write_bytes(data[:n])
+        want = [d for _, _, d in read_mcap(cut)]
+        fixed = tmp_path / f"fixed-{n}.mcap"
+        r = recover(cut, fixed)
+        assert (r.messages, r.channels, r.truncated) == (len(want), 1, n < len(data)), n
+        with fixed.open("rb") as f:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            assert summary is not None and summary.statistics is not None
+            assert summary.statistics.message_count == len(want)
+            assert [m.data for _, _, m in reader.iter_messages()] == want
+            assert [s.data for s in summary.schemas.values()] == [b"{}"]
 
     bad = bytearray(data)
     i = data.index(b"cut-test", len(data) // 3)
@@ -171,9 +185,20 @@ def test_read_mcap_stops_cleanly_at_any_cut_and_rejects_damage(tmp_path: Path) -
     cut.write_bytes(bytes(bad))
     with pytest.raises(ConfigError, match="corrupt"):
         read_mcap(cut)
+    r = recover(cut, tmp_path / "salvaged.mcap")  # --recover keeps what came before the damage
+    assert r.truncated and "damaged record" in r.damage and 10 <= r.messages < 60
+    assert [d for _, _, d in read_mcap(tmp_path / "salvaged.mcap")] == payloads[: r.messages]
+    with pytest.raises(ConfigError, match="already exists"):
+        recover(cut, tmp_path / "salvaged.mcap")
+    with pytest.raises(ConfigError, match="is the input"):
+        recover(cut, cut, overwrite=True)
     cut.write_bytes(b"definitely not an mcap file")
     with pytest.raises(ConfigError, match="not an MCAP file"):
         read_mcap(cut)
+    with pytest.raises(ConfigError, match="not an MCAP file"):
+        recover(cut, tmp_path / "nothing.mcap")
+    assert not (tmp_path / "nothing.mcap").exists()
+    assert not list(tmp_path.glob(".*partial"))
 
 
 def test_exceptions_still_finish_the_file(zenoh_client: Any, tmp_path: Path) -> None:
@@ -211,7 +236,59 @@ def test_exceptions_still_finish_the_file(zenoh_client: Any, tmp_path: Path) -> 
     assert summary is not None and summary.statistics is not None and summary.statistics.message_count == 5
 
 
-def test_kill_9_loses_at_most_the_last_second(zenoh_router: str, zenoh_client: Any, tmp_path: Path) -> None:
+@pytest.mark.parametrize("by_size", [False, True], ids=["every-sync", "big-backlog"])
+def test_the_file_is_a_complete_mcap_after_every_sync(
+    zenoh_client: Any, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, by_size: bool
+) -> None:
+    """What a kill -9 would leave at any moment opens with make_reader. ``big-backlog``: no
+    timed sync during the test, closed chunks written because too many bytes waited."""
+    path = tmp_path / "live.mcap"
+    if by_size:
+        monkeypatch.setattr(recorder, "COMMIT_BYTES", 300)
+        rec = Recorder(path, "sy", flush_interval=60.0, chunk_size=500)
+    else:
+        rec = Recorder(path, "sy", flush_interval=0.05)
+    try:
+        rec.attach(zenoh_client)
+        seen = 0
+        for round_ in range(5):
+            for i in range(20):
+                zenoh_client.put("wmr/sy/pose", encode(Pose(stamp=1.0 + i, seq=20 * round_ + i, source="x" * 100)))
+            want = 20 * (round_ + 1)
+            wait_for(lambda: rec.messages == want, what=f"{want} messages recorded")  # noqa: B023 - called at once
+            time.sleep(0.2)  # a few syncs
+            snapshot = tmp_path / f"snap{round_}.mcap"
+            snapshot.write_bytes(path.read_bytes())  # what a kill -9 now would leave
+            with snapshot.open("rb") as f:
+                reader = make_reader(f)
+                assert reader.get_summary() is None
+                seqs = [decode(Pose, m.data).seq for _, _, m in reader.iter_messages()]
+            assert seqs == list(range(len(seqs))) and seen < len(seqs) <= want, (seqs, want)
+            assert by_size or len(seqs) == want
+            seen = len(seqs)
+    finally:
+        rec.close()
+    with path.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None and summary.statistics.message_count == 100
+
+
+def test_recover_usage_errors(tmp_path: Path, wmr: WmrRunner) -> None:
+    for args, needle in [
+        (["--recover", "a.mcap"], "expected 2 arguments"),
+        (["--recover", "a.mcap", "b.mcap", "--out", "c.mcap"], "no --out"),
+        ([], "--out FILE.mcap is required"),
+    ]:
+        r = wmr("record", *args)
+        assert r.returncode == 2 and needle in r.stderr, (args, r.stderr)
+    r = wmr("record", "--recover", "missing.mcap", "out.mcap")
+    assert r.returncode == 2 and "cannot read missing.mcap" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "out.mcap").exists()
+
+
+def test_kill_9_loses_at_most_the_last_second(
+    zenoh_router: str, zenoh_client: Any, tmp_path: Path, wmr: WmrRunner
+) -> None:
     out = tmp_path / "killed.mcap"
     proc = popen_wmr("record", "--out", str(out), "--robot", "dur", "--connect", zenoh_router, cwd=tmp_path)
     try:
@@ -231,11 +308,31 @@ def test_kill_9_loses_at_most_the_last_second(zenoh_router: str, zenoh_client: A
             proc.kill()
         proc.communicate(timeout=10)
     assert proc.returncode == -signal.SIGKILL
-    assert not out.read_bytes().endswith(MCAP_MAGIC)  # never finished: no summary, no footer
     got = [d for _, _, d in read_mcap(out)]
     assert got == [p for _, p in sent[: len(got)]]  # a prefix, in order, nothing invented
     must_have = sum(1 for t, _ in sent if t < t_kill - 1.0)
     assert len(got) >= must_have > 100, (len(got), must_have, len(sent))
+
+    # What the kill left is a complete MCAP without a summary: the mcap library's default
+    # reader (what Foxglove-like tools do: footer first) reads it as it is ...
+    assert out.read_bytes().endswith(MCAP_MAGIC)
+    with out.open("rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary() is None  # never finished: no index
+        assert [m.data for _, _, m in reader.iter_messages(log_time_order=False)] == got
+
+    # ... and `wmr record --recover` rewrites it into a finished, indexed one.
+    r = wmr("record", "--recover", str(out), "fixed.mcap")
+    assert r.returncode == 0, r.stderr
+    assert f"recovered fixed.mcap: {len(got)} messages on 1 channels" in r.stdout, r.stdout
+    with (tmp_path / "fixed.mcap").open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        assert summary.statistics.message_count == len(got) and summary.chunk_indexes
+        assert {s.name for s in summary.schemas.values()} == {"Pose"}
+        assert [m.data for _, _, m in reader.iter_messages()] == got
+        assert {md.name for md in reader.iter_metadata()} == {"wmr"}
 
 
 def test_ctrl_c_and_duration_finish_the_file(

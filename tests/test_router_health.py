@@ -16,6 +16,7 @@ import subprocess
 import tempfile
 import threading
 import time
+import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -610,3 +611,99 @@ def test_the_bridge_drives_the_simulators_mcu_over_tcp(
         )
     finally:
         sub.undeclare()
+
+
+# --- wmr up and wmr status: the dashboard and its config file ---------------------------------
+
+
+def up_args(tmp_path: Path, **kw: Any) -> Any:
+    from argparse import Namespace
+
+    defaults = {
+        "robot": ROBOT,
+        "listen": f"tcp/127.0.0.1:{free_port()}",
+        "services": "dashboard",
+        "log_dir": str(tmp_path / "logs"),
+        "config_dir": None,
+        "no_status": False,
+        "max_backoff": 30.0,
+    }
+    return Namespace(**{**defaults, **kw})
+
+
+def test_wmr_status_expects_what_wmr_up_starts() -> None:
+    from services.launcher import DEFAULT_SERVICES
+    from services.status import build_parser
+
+    assert "dashboard" in DEFAULT_SERVICES
+    assert build_parser().parse_args([]).expect.split(",") == list(DEFAULT_SERVICES)
+    assert build_parser().parse_args(["--expect", "controller"]).expect == "controller"
+
+
+def test_up_takes_the_dashboard_url_from_its_config_and_logs_status_changes_only(tmp_path: Path) -> None:
+    from services.launcher import Supervisor
+
+    sup = Supervisor(up_args(tmp_path, services="simulator,dashboard"))
+    assert sup.dashboard_url == "http://127.0.0.1:8080"
+    assert "--config" not in sup.children["dashboard"].argv
+    conf = tmp_path / "conf"
+    conf.mkdir()
+    (conf / "dashboard.toml").write_text('[dashboard]\nport = 9123\nhost = "0.0.0.0"\n')
+    sup = Supervisor(up_args(tmp_path, services="simulator,dashboard", config_dir=str(conf)))
+    assert sup.dashboard_url == "http://127.0.0.1:9123"
+    assert sup.children["dashboard"].argv[-2:] == ["--config", str(conf / "dashboard.toml")]
+    assert "--config" not in sup.children["simulator"].argv  # no simulator.toml there
+
+    last: dict[str, str] = {}
+    first = sup.status_changes(last)
+    assert len(first) == 2 and all("down" in line and " up " not in line for line in first)
+    assert sup.status_changes(last) == []  # nothing changed: nothing printed
+    sup.children["dashboard"].alive = True
+    (changed,) = sup.status_changes(last)
+    assert "dashboard" in changed and "alive" in changed
+    sup.children["dashboard"].restarts = 1
+    assert len(sup.status_changes(last)) == 1
+
+    (conf / "dashboard.toml").write_text("port = 0\n")
+    with pytest.raises(ConfigError, match="--port must be within"):
+        Supervisor(up_args(tmp_path, config_dir=str(conf)))
+
+
+def test_wmr_up_serves_the_dashboard_where_its_config_says(tmp_path: Path) -> None:
+    endpoint, port, robot = f"tcp/127.0.0.1:{free_port()}", free_port(), "rh-up"
+    conf = tmp_path / "conf"
+    conf.mkdir()
+    (conf / "dashboard.toml").write_text(f"port = {port}\nrender_hz = 2\n")
+    up = subprocess.Popen(
+        wmr_command("up", "--robot", robot, "--listen", endpoint, "--services", "dashboard",
+                    "--config-dir", str(conf), "--log-dir", str(tmp_path / "logs")),
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env(), cwd=tmp_path,
+    )  # fmt: skip
+    session = None
+    try:
+        time.sleep(1.0)
+        session = zenoh.open(zenoh_config(ZenohSettings(connect=(endpoint,))))
+        wait_until(lambda: service_alive(session, robot, "dashboard"), 30, "the dashboard alive")
+
+        def page() -> bytes:
+            try:
+                return bytes(urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=5).read())
+            except OSError:  # its web server may start listening just after its token appears
+                return b""
+
+        wait_until(lambda: b"<html" in page()[:200].lower(), 30, f"the dashboard's page on port {port}")
+        status = wmr("status", "--robot", robot, "--connect", endpoint)  # expects the whole default stack
+        assert status.returncode == 1, status.stdout + status.stderr
+        assert re.search(r"dashboard\s+alive", status.stdout) and re.search(r"controller\s+MISSING", status.stdout)
+        status = wmr("status", "--robot", robot, "--connect", endpoint, "--expect", "dashboard")
+        assert status.returncode == 0, status.stdout + status.stderr
+        time.sleep(3.0)  # uptime ticks on; a pipe gets no new line for it
+    finally:
+        if session is not None:
+            session.close()
+        up.send_signal(signal.SIGINT)
+        out, _ = up.communicate(timeout=30)
+    assert up.returncode == 0, out
+    assert f"dashboard: http://127.0.0.1:{port}\n" in out, out
+    lines = [line for line in out.splitlines() if re.match(r"\s+dashboard\s+(down|starting|alive)", line)]
+    assert 1 <= len(lines) <= 3 and all(" up " not in line for line in lines), out
