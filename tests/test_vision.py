@@ -206,33 +206,63 @@ def test_intrinsics_reject_a_bad_view() -> None:
     assert res.rejected == [5] and res.rms_px < 0.2 and abs(res.camera.K[0, 0] - 500) < 3
 
 
-@pytest.mark.parametrize("yaw", [0.3, 0.3 + math.pi])
-def test_floor_frame_is_right_handed_z_up_whatever_end_the_corners_start(yaw: float) -> None:
-    truth = default_camera(1280, 720)
-    cols, rows, sq = 9, 6, 0.05
-    tex = checkerboard_texture(cols, rows, sq, px_per_square=16)
-    bx, by = 0.2, -0.1
+def _board_pose(yaw: float, bx: float = 0.2, by: float = -0.1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The board plane's u, v axes and centre in the simulated camera's world, turned by ``yaw``."""
     u = np.array([math.cos(yaw), math.sin(yaw), 0.0])
     v = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
+    return u, v, np.array([bx, by, 0.0])
+
+
+@pytest.mark.parametrize("yaw", [0.3, 0.3 + math.pi, 2.0, 2.0 + math.pi])
+@pytest.mark.parametrize(("printed", "given"), [((9, 6), (9, 6)), ((6, 9), (6, 9)), ((9, 6), (6, 9))])
+def test_floor_frame_is_the_same_whatever_way_the_board_lies(
+    yaw: float, printed: tuple[int, int], given: tuple[int, int]
+) -> None:
+    """Turned by 180 degrees, or a 9x6 board called 6x9, the board gives the same frame on it:
+    origin at the black end's inner corner, x along the odd-count side toward the white end,
+    y into the board, z up."""
+    truth = default_camera(1280, 720)
+    (tc, tr), sq = printed, 0.05
+    tex = checkerboard_texture(tc, tr, sq, px_per_square=16)
+    u, v, centre = _board_pose(yaw)
     img = _render_board(
-        truth.K,
-        truth.dist,
-        (1280, 720),
-        truth.R @ np.column_stack([u, v]),
-        truth.R @ np.array([bx, by, 0.0]) + truth.t,
-        tex,
+        truth.K, truth.dist, (1280, 720), truth.R @ np.column_stack([u, v]), truth.R @ centre + truth.t, tex
     )
-    assert find_checkerboard(img, cols, rows) is not None
-    res = floor_from_checkerboard(Camera(1280, 720, truth.K), img, cols, rows, sq)
+    res = floor_from_checkerboard(Camera(1280, 720, truth.K), img, *given, sq)
     assert res.rms_px < 0.3 and "black end" in res.world and not res.warning
-    # expected: origin at the black end's inner corner with the board on +y, x along u
-    nx, ny = cols + 1, rows + 1
-    origin = np.array([bx, by, 0.0]) + (sq - nx * sq / 2) * u + (ny * sq / 2 - rows * sq) * v
-    Rb = np.column_stack([u, v, [0.0, 0.0, 1.0]])
-    c_expected = Rb.T @ (truth.centre - origin)
-    assert np.allclose(res.camera.centre, c_expected, atol=0.01), (res.camera.centre, c_expected)
-    assert res.camera.centre[2] > 2.4  # z up toward the camera
-    assert np.linalg.det(res.camera.R) > 0
+    nx, ny = tc + 1, tr + 1  # squares; the top-left one (min u, max v) is black
+    if tc % 2:  # odd count along u: black end at min u
+        x, y, origin = u, v, centre + (sq - nx * sq / 2) * u + (ny * sq / 2 - tr * sq) * v
+    else:  # odd count along v: black end at max v
+        x, y, origin = -v, u, centre + (sq - nx * sq / 2) * u + (ny * sq / 2 - sq) * v
+    R_expected = truth.R @ np.column_stack([x, y, [0.0, 0.0, 1.0]])
+    assert np.allclose(res.camera.R, R_expected, atol=0.01), (res.camera.R, R_expected)
+    assert np.allclose(res.camera.t, truth.R @ origin + truth.t, atol=0.01)
+    assert res.camera.centre[2] > 2.4 and np.linalg.det(res.camera.R) > 0  # z up toward the camera
+
+
+@pytest.mark.parametrize("board", ["8x6", "9x7", "6x6"])
+def test_floor_refuses_a_board_that_looks_the_same_turned_around(board: str, tmp_path: Path) -> None:
+    img = tmp_path / "floor.png"
+    cv2.imwrite(str(img), np.full((720, 1280), 128, np.uint8))
+    calib = tmp_path / "cam.yaml"
+    save_camera(calib, Camera(1280, 720, default_camera(1280, 720).K))
+    done = vision(
+        "calibrate",
+        "floor",
+        "--image",
+        str(img),
+        "--calibration",
+        str(calib),
+        "--board",
+        board,
+        "--square",
+        "0.05",
+        "--out",
+        str(tmp_path / "out.yaml"),
+    )
+    assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert "180 degrees" in done.stderr and "9x6" in done.stderr and not (tmp_path / "out.yaml").exists()
 
 
 def test_floor_frame_from_a_marker() -> None:
@@ -356,3 +386,236 @@ def test_markers_sheets_at_true_scale(tmp_path: Path) -> None:
     assert done.returncode == 0 and (tmp_path / "m.pdf").read_bytes().startswith(b"%PDF")
     done = vision("markers", "marker", "--ids", "0,1,2", "--size", "0.15", "--out", str(tmp_path / "m2.pdf"))
     assert done.returncode == 2 and "does not fit" in done.stderr
+
+
+GOOD_K = "!!opencv-matrix\n  rows: 3\n  cols: 3\n  dt: d\n  data: [500., 0., 320., 0., 500., 240., 0., 0., 1.]"
+GOOD_POSE = "rvec: [3.14159, 0., 0.]\ntvec: [0., 0., 2.5]"
+
+
+@pytest.mark.parametrize(
+    ("body", "field", "needle"),
+    [
+        (
+            "camera_matrix:\n  rows: 3\n  cols: 3\n  data: [500, 0, 320, 0, 500, 240, 0, 0, 1]",
+            "camera_matrix",
+            "opencv-matrix",
+        ),  # no !!opencv-matrix tag: cv2.error in node.mat()
+        (
+            "camera_matrix: !!opencv-matrix\n  rows: 3\n  cols: 3\n  dt: d\n  data: [1., 2.]",
+            "camera_matrix",
+            "opencv-matrix",
+        ),
+        ('camera_matrix: "abc"', "camera_matrix", "numbers"),
+        ("camera_matrix: [[500, 0, 320], [0, 500, 240]]", "camera_matrix", "3x3"),
+        ("camera_matrix: [[500, 0, 320], [0, 500, 240], [0, 0]]", "camera_matrix", "numbers"),
+        ("camera_matrix: [[-500, 0, 320], [0, 500, 240], [0, 0, 1]]", "camera_matrix", "fx, fy > 0"),
+        ("camera_matrix: [[500, 0, .nan], [0, 500, 240], [0, 0, 1]]", "camera_matrix", "finite"),
+        (f"camera_matrix: {GOOD_K}\ndistortion_coefficients: [0.1, 0.2, 0.3]", "distortion_coefficients", "got 3"),
+        (
+            f"camera_matrix: {GOOD_K}\ndistortion_coefficients: [[0.1, 0.2], [0.3, 0.4]]",
+            "distortion_coefficients",
+            "1xN",
+        ),
+        (
+            f"camera_matrix: {GOOD_K}\ndistortion_coefficients: [0.1, .inf, 0, 0, 0]",
+            "distortion_coefficients",
+            "finite",
+        ),
+        (f"camera_matrix: {GOOD_K}\nrvec: [3.14159, 0., 0.]\ntvec: [0, 0, [2.5]]", "tvec", "numbers"),
+        (f"camera_matrix: {GOOD_K}\nrvec: [3.14159, 0., 0.]\ntvec: [0, 0, 1e400]", "tvec", "finite"),
+        (f"camera_matrix: {GOOD_K}\nrvec: [[1, 0, 0], [0, 1, 0], [0, 0, 1]]\ntvec: [0, 0, 2.5]", "rvec", "3x1"),
+        (f"camera_matrix: {GOOD_K}\nrvec: [3.14159, 0., 0.]", "rvec", "both rvec and tvec"),
+        (f"camera_matrix: {GOOD_K}\n{GOOD_POSE}\ncamera_height_m: [2.5, 1]", "camera_height_m", "a number"),
+    ],
+)
+def test_a_calibration_file_of_the_wrong_shape_is_refused_naming_the_field(
+    tmp_path: Path, body: str, field: str, needle: str
+) -> None:
+    path = tmp_path / "cam.yaml"
+    path.write_text(f"%YAML:1.0\n---\nimage_width: 640\nimage_height: 480\n{body}\n")
+    with pytest.raises(ConfigError) as err:
+        load_camera(str(path))
+    text = str(err.value)
+    assert str(path) in text and field in text and needle in text, text
+
+
+@pytest.mark.parametrize("size", ["image_width: 640.5", "image_width: -640", 'image_width: "640"', "image_width: .nan"])
+def test_the_image_size_must_be_positive_whole_numbers(tmp_path: Path, size: str) -> None:
+    path = tmp_path / "cam.yaml"
+    path.write_text(f"%YAML:1.0\n---\n{size}\nimage_height: 480\ncamera_matrix: {GOOD_K}\n")
+    with pytest.raises(ConfigError, match="image_width must be a positive whole number"):
+        load_camera(str(path))
+
+
+def test_a_wrong_calibration_is_one_error_line_from_every_command(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(
+        f"%YAML:1.0\n---\nimage_width: 640\nimage_height: 480\ncamera_matrix: {GOOD_K}\n"
+        "rvec: [3.14159, 0., 0.]\ntvec: [0, 0, [2.5]]\nnotes: {a: [1, [2]]}\n"
+    )
+    cv2.imwrite(str(tmp_path / "floor.png"), np.full((480, 640), 128, np.uint8))
+    for args in (
+        ["vision", "--source", "zenoh", "--calibration", str(bad), "--output", str(tmp_path / "p.csv")],
+        [
+            "calibrate",
+            "floor",
+            "--image",
+            str(tmp_path / "floor.png"),
+            "--calibration",
+            str(bad),
+            "--board",
+            "9x6",
+            "--square",
+            "0.05",
+            "--out",
+            str(tmp_path / "out.yaml"),
+        ],
+    ):
+        done = vision(*args)
+        assert done.returncode == 2, done.stderr
+        lines = done.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith(f"wmr {args[0]}: error: calibration file {bad}: tvec"), lines
+    # someone else's field that is not plain data is not ours to refuse
+    good = tmp_path / "good.yaml"
+    good.write_text(bad.read_text().replace("[0, 0, [2.5]]", "[0, 0, 2.5]"))
+    assert load_camera(str(good)).centre[2] == pytest.approx(2.5, abs=1e-4)
+
+
+def test_save_camera_is_atomic_and_refuses_an_unwritable_path(tmp_path: Path) -> None:
+    (tmp_path / "a_file").write_text("x")
+    for out in (tmp_path / "a_file" / "cam.yaml", tmp_path):
+        with pytest.raises(ConfigError, match="cannot write the calibration to"):
+            save_camera(out, default_camera(640, 480))
+    done = vision("calibrate", "sim", "--out", str(tmp_path / "a_file" / "cam.yaml"))
+    assert done.returncode == 2 and "Traceback" not in done.stderr, done.stderr
+    assert done.stderr.strip().splitlines() == [
+        f"wmr calibrate: error: cannot write the calibration to {tmp_path / 'a_file' / 'cam.yaml'}: "
+        f"{tmp_path / 'a_file'} is a file, not a folder"
+    ]
+    out = tmp_path / "cam.yaml"
+    save_camera(out, default_camera(640, 480), {"view_errors_px": np.array([[0.1, 0.2, 0.3]])})
+    save_camera(out, default_camera(1280, 720))  # over the old one
+    assert load_camera(str(out)).width == 1280 and sorted(p.name for p in tmp_path.iterdir()) == ["a_file", "cam.yaml"]
+
+
+def test_a_non_finite_pose_is_lost_never_published_or_written(monkeypatch: pytest.MonkeyPatch) -> None:
+    import wmr.vision.tracker as tracker_mod
+    from services.vision.service import Service, _csv_row
+    from wmr.messages import Pose, decode
+
+    cam = default_camera(640, 480)
+    img = SceneRenderer(cam, SceneConfig(), seed=0).render([(0.1, 0.1, 0.0)])
+    tr = MarkerTracker(cam)
+    monkeypatch.setattr(tracker_mod, "square_on_plane", lambda *a: (float("nan"), 0.0, 0.0, 0.0, 0.0))
+    m = tr.process(img, 1.0)
+    assert m.lost and m.reason == "non-finite pose" and m.quality == 0
+    monkeypatch.setattr(tracker_mod, "square_on_plane", lambda *a: (0.1, 0.1, 0.0, float("inf"), 0.0))
+    assert tr.process(img, 1.1).lost
+    # and should one get through anyway, the CSV and the publisher take it as lost
+    bad = tracker_mod.Measurement(2.0, float("nan"), 0.0, 0.0, False, float("nan"), 0)
+    assert _csv_row(bad) == ["2.000000", "", "", "", "0", "0"]
+    sent: list[bytes] = []
+    svc = Service(None, None, None)  # type: ignore[arg-type]
+    svc.put = sent.append
+    svc.publish(bad)
+    pose = decode(Pose, sent[0])
+    assert pose.marker_lost and pose.quality == 0 and math.isfinite(pose.x)
+
+
+def test_a_recording_needs_its_calibration(tmp_path: Path) -> None:
+    cam = default_camera(640, 480)
+    _write_frames(tmp_path / "frames", cam, 3)
+    out = tmp_path / "p.csv"
+    done = vision("--source", str(tmp_path / "frames"), "--output", str(out))
+    assert done.returncode == 2 and not out.exists(), done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--calibration cam.yaml" in lines[0] and "real camera" in lines[0], lines
+    done = vision("--source", str(tmp_path / "frames"), "--calibration", "sim", "--output", str(out))
+    assert done.returncode == 0 and "3 frames, 3 poses" in done.stdout, done.stderr
+
+
+def test_a_calibration_at_another_resolution_is_scaled_or_refused(tmp_path: Path) -> None:
+    # default_camera(640, 360) is default_camera(1280, 720) at half the resolution
+    poses = _write_frames(tmp_path / "frames", default_camera(640, 360), 4)
+    calib = tmp_path / "cam.yaml"
+    save_camera(calib, default_camera(1280, 720))
+    out = tmp_path / "p.csv"
+    done = vision("--source", str(tmp_path / "frames"), "--calibration", str(calib), "--output", str(out))
+    assert done.returncode == 0, done.stderr
+    assert done.stderr.strip().splitlines() == [
+        "wmr vision: note: the calibration is for 1280x720 px, the frames are 640x360 px: "
+        "its intrinsics are scaled by 0.5"
+    ]
+    row = read_csv(out)[0]
+    assert abs(float(row["x"]) - poses[0][0]) < 0.003 and abs(float(row["y"]) - poses[0][1]) < 0.003
+    save_camera(calib, default_camera(640, 480))
+    done = vision("--source", str(tmp_path / "frames"), "--calibration", str(calib), "--output", str(out))
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "another aspect ratio" in lines[0] and "640x360" in lines[0], lines
+
+
+def test_intrinsics_from_a_short_video_take_views_by_its_own_time(tmp_path: Path) -> None:
+    W, H = 640, 480
+    K = np.array([[520.0, 0, 321.0], [0, 518.0, 243.0], [0, 0, 1]])
+    tex = checkerboard_texture(9, 6, 0.025, px_per_square=16)
+    rng = np.random.default_rng(5)
+    video = tmp_path / "board.avi"
+    wr = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (W, H), isColor=True)
+    for _ in range(8):  # 8 board poses, 8 frames each: 2.1 s of video, processed in well under that
+        rvec = np.array([rng.uniform(-0.6, 0.6), rng.uniform(-0.6, 0.6), rng.uniform(-0.3, 0.3)])
+        R, _ = cv2.Rodrigues(rvec)
+        t = np.array([rng.uniform(-0.05, 0.05), rng.uniform(-0.03, 0.03), rng.uniform(0.45, 0.6)])
+        frame = cv2.cvtColor(_render_board(K, np.zeros(5), (W, H), R, t, tex), cv2.COLOR_GRAY2BGR)
+        for _ in range(8):
+            wr.write(frame)
+    wr.release()
+    out = tmp_path / "cam.yaml"
+    done = vision(
+        "calibrate",
+        "intrinsics",
+        "--source",
+        str(video),
+        "--views",
+        "20",
+        "--board",
+        "9x6",
+        "--square",
+        "0.025",
+        "--out",
+        str(out),
+    )
+    assert done.returncode == 0, done.stderr
+    assert "view 5/20 at 2.00 s" in done.stdout and "view 6/20" not in done.stdout, done.stdout  # 0, 0.5, ... 2 s
+    fs = cv2.FileStorage(str(out), cv2.FILE_STORAGE_READ)
+    errs = fs.getNode("view_errors_px").mat()  # per-view errors are saved, 1 x N
+    fs.release()
+    assert errs.shape == (1, 5 - done.stdout.count("rejected ("))
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["marker", "--ids", ",".join(str(i) for i in range(20)), "--size", "0.03"],
+        ["marker", "--ids", "0", "--size", "0.12"],
+        ["checkerboard", "--board", "9x6", "--square", "0.025"],
+        ["charuco", "--board", "7x5", "--square", "0.035", "--marker-length", "0.026"],
+    ],
+)
+def test_sheets_stay_inside_the_page_margins(tmp_path: Path, args: list[str]) -> None:
+    out = tmp_path / "sheet.png"
+    done = vision("markers", *args, "--out", str(out), "--dpi", "100")
+    assert done.returncode == 0, done.stderr
+    img = cv2.imread(str(out), cv2.IMREAD_GRAYSCALE)
+    edge = round(9.0 / 25.4 * 100)  # the outer 9 mm of the 10 mm margin: nothing printed there
+    for strip in (img[:edge], img[-edge:], img[:, :edge], img[:, -edge:]):
+        assert strip.min() > 200, (args, strip.min())
+
+
+def test_every_sheet_says_how_to_print_it() -> None:
+    from services.vision.markers import print_note
+
+    png = print_note("m.png", 300, "a4", 210.0, 297.0)
+    assert "100 %" in png and "300 dpi" in png and "2480 x 3508 px" in png and "A4 portrait" in png
+    pdf = print_note("m.pdf", 300, "a3", 420.0, 297.0)
+    assert "100 %" in pdf and "vector PDF" in pdf and "A3 landscape" in pdf

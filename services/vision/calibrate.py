@@ -13,14 +13,17 @@ Files are OpenCV YAML (``cv2.FileStorage``); see :mod:`services.vision.calibio`.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
+import numpy as np
 
 from services.vision.calibio import load_camera, save_camera
-from services.vision.sources import IMAGE_EXTS, open_source
+from services.vision.sources import IMAGE_EXTS, Frame, open_source
 from wmr.errors import ConfigError, require_positive
 from wmr.vision.calib import (
     Charuco,
@@ -34,6 +37,8 @@ from wmr.vision.calib import (
 )
 from wmr.vision.camera import default_camera, fov_deg
 
+VIEW_SPACING_S = 0.5  #: least time between two views grabbed from --source, s
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
@@ -46,7 +51,11 @@ def build_parser() -> argparse.ArgumentParser:
     i = sub.add_parser("intrinsics", help="camera matrix and distortion from checkerboard or ChArUco views")
     src = i.add_mutually_exclusive_group(required=True)
     src.add_argument("--images", help="folder of board views")
-    src.add_argument("--source", help="live source (device, URL, video file): views are grabbed from it")
+    src.add_argument(
+        "--source",
+        help="device, URL or video file: views with the board are grabbed from it, 0.5 s apart "
+        "(wall clock live, the recording's own time in a file)",
+    )
     i.add_argument("--views", type=int, default=20, help="views to grab from --source (default 20)")
     i.add_argument("--board", required=True, help="COLSxROWS inner corners (ChArUco: squares), e.g. 9x6")
     i.add_argument("--square", type=float, required=True, help="square side, m")
@@ -126,24 +135,28 @@ def cmd_intrinsics(a: argparse.Namespace) -> int:
                 names.append(name)
     else:
         src = open_source(a.source)
-        last = 0.0
+        # views at least VIEW_SPACING_S apart: on a live source the wall clock (time to move the
+        # board), in a recording its own time, so a short video still gives many views
+        clock: Callable[[Frame], float] = (lambda fr: time.monotonic()) if src.live else (lambda fr: fr.stamp)
+        last = -math.inf
         try:
             for fr in src.frames():
-                if fr.image is None or time.monotonic() - last < 0.5:
+                if fr.image is None or clock(fr) - last < VIEW_SPACING_S:
                     continue
                 got = find(fr.image)
                 if got:
-                    last = time.monotonic()
+                    last = clock(fr)
                     size = (fr.image.shape[1], fr.image.shape[0])
                     views.append(got)
                     names.append(f"frame {fr.seq}")
-                    print(f"  view {len(views)}/{a.views}: move the board to a new place and angle")
+                    hint = ": move the board to a new place and angle" if src.live else f" at {fr.stamp:.2f} s"
+                    print(f"  view {len(views)}/{a.views}{hint}")
                 if len(views) >= a.views:
                     break
         finally:
             src.close()
     if size is None:
-        raise ConfigError("no images")
+        raise ConfigError(f"no view with the {cols}x{rows} board found in {a.images or a.source}")
     res = calibrate_intrinsics(views, size, reject_floor_px=a.max_view_error, fix_k3=not a.k3)  # type: ignore[arg-type]
     for i, e in zip(res.used, res.view_errors_px, strict=True):
         print(f"  {names[i]}: {e:.3f} px")
@@ -158,6 +171,7 @@ def cmd_intrinsics(a: argparse.Namespace) -> int:
             "rms_px": res.rms_px,
             "views_used": len(res.used),
             "views_rejected": len(res.rejected),
+            "view_errors_px": np.asarray(res.view_errors_px, dtype=float).reshape(1, -1),
             "board": f"{'charuco ' if charuco else ''}{cols}x{rows} square {a.square}",
         },
     )
@@ -179,8 +193,18 @@ def cmd_floor(a: argparse.Namespace) -> int:
     img = cv2.imread(a.image, cv2.IMREAD_GRAYSCALE)
     if img is None:
         raise ConfigError(f"--image {a.image}: not a readable image")
-    if (img.shape[1], img.shape[0]) != (cam.width, cam.height):
-        raise ConfigError(f"--image is {img.shape[1]}x{img.shape[0]}, the calibration {cam.width}x{cam.height}")
+    w, h = img.shape[1], img.shape[0]
+    if (w, h) != (cam.width, cam.height):
+        try:
+            scaled = cam.for_frames(w, h)
+        except ConfigError as exc:
+            raise ConfigError(f"--image {a.image}: {exc}") from None
+        print(
+            f"note: the calibration is for {cam.width}x{cam.height} px, --image is {w}x{h} px: "
+            f"its intrinsics are scaled by {w / cam.width:.4g}",
+            file=sys.stderr,
+        )
+        cam = scaled
     if a.marker_id is not None:
         if a.marker_size is None:
             raise ConfigError("--marker-id needs --marker-size")

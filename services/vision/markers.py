@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import textwrap
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +26,9 @@ from wmr.vision.tracker import dictionary
 PAPER_MM = {"a4": (210.0, 297.0), "a3": (297.0, 420.0), "letter": (215.9, 279.4)}
 MARGIN_MM = 10.0
 CAPTION_MM = 14.0  #: reserved below the content for the scale bar and the text
+PT_MM = 25.4 / 72.0  #: one typographic point, mm
+CHAR_EM = 0.62  #: mean character width of the caption font (DejaVu Sans), em; a little generous
+LINE_EM = 1.25  #: caption line height, em
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -83,19 +87,39 @@ def _rect(ax: Any, x: float, y: float, w: float, h: float, colour: str = "black"
     ax.add_patch(Rectangle((x, y), w, h, facecolor=colour, edgecolor="none", linewidth=0))
 
 
-def _caption(ax: Any, pw: float, text: str, dpi_note: str) -> None:
+def print_note(out: str, dpi: int, paper: str, pw: float, ph: float) -> str:
+    """How to print the sheet: paper, orientation, 100 %, and the resolution of a PNG."""
+    orient = "landscape" if pw > ph else "portrait"
+    how = f"{paper.upper()} {orient} ({pw:g} x {ph:g} mm): print at 100 % (actual size, no fit-to-page)"
+    if Path(out).suffix.lower() == ".png":
+        px = (round(pw / 25.4 * dpi), round(ph / 25.4 * dpi))
+        return f"{how}; PNG at {dpi} dpi ({px[0]} x {px[1]} px): print it at {dpi} dpi"
+    return f"{how}; vector PDF, exact at any printer resolution"
+
+
+def _fit(lines: list[str], width_mm: float, height_mm: float) -> tuple[list[str], float]:
+    """``lines`` wrapped to ``width_mm`` at the largest font size (pt, 7 down to 4) whose lines
+    fit in ``height_mm``."""
+    size = 7.0
+    while True:
+        chars = max(int(width_mm / (CHAR_EM * size * PT_MM)), 10)
+        wrapped = [w for line in lines for w in textwrap.wrap(line, chars)]
+        if len(wrapped) * LINE_EM * size * PT_MM <= height_mm or size <= 4.0:
+            return wrapped, size
+        size -= 0.5
+
+
+def _caption(ax: Any, pw: float, lines: list[str]) -> None:
+    """The 100 mm scale bar and ``lines`` of text right of it, wrapped to stay inside the page's
+    margins and below the content."""
     y = MARGIN_MM
     _rect(ax, MARGIN_MM, y, 100.0, 1.5)
     for x in (MARGIN_MM, MARGIN_MM + 100.0):
         _rect(ax, x - 0.25, y, 0.5, 4.0)
     ax.text(MARGIN_MM, y + 5.5, "100 mm", fontsize=8)
-    ax.text(
-        MARGIN_MM + 110,
-        y,
-        text + "\nprint at 100 % (actual size, no fit-to-page)" + dpi_note,
-        fontsize=7,
-        va="bottom",
-    )
+    x = MARGIN_MM + 105.0
+    wrapped, size = _fit(lines, pw - MARGIN_MM - x, CAPTION_MM - 2.0)
+    ax.text(x, y, "\n".join(wrapped), fontsize=size, va="bottom", linespacing=LINE_EM)
 
 
 def _save(fig: Any, out: str, dpi: int) -> str:
@@ -149,13 +173,18 @@ def cmd_marker(a: argparse.Namespace) -> str:
             for c in range(n):
                 if bits[r, c]:
                     _rect(ax, x0 + c * mod, y0 + (n - 1 - r) * mod, mod, mod)
-        ax.text(x0, y0 - 5, f"{a.dictionary} id {mid}  ({size:g} mm)  ↑ robot forward", fontsize=7)
+        label = f"{a.dictionary} id {mid} ({size:g} mm) ↑ front"
+        # in the outer part of the quiet zone, small enough for the cell
+        fs = min(7.0, 0.25 * gap / PT_MM, cell / (CHAR_EM * PT_MM * len(label)))
+        ax.text(x0, y0 - 0.85 * gap, label, fontsize=fs, va="center")
     _caption(
         ax,
         pw,
-        f"ArUco {a.dictionary}, ids {a.ids}: black square side {size:g} mm; the top edge points to "
-        "the robot's front; centre the marker on the axle midpoint",
-        "",
+        [
+            f"ArUco {a.dictionary}, ids {a.ids}: black square side {size:g} mm; the top edge points to "
+            "the robot's front; centre the marker on the axle midpoint",
+            print_note(a.out, a.dpi, a.paper, pw, ph),
+        ],
     )
     return _save(fig, a.out, a.dpi)
 
@@ -174,11 +203,11 @@ def cmd_checkerboard(a: argparse.Namespace) -> str:
     _caption(
         ax,
         pw,
-        f"checkerboard {cols}x{rows} inner corners ({nx}x{ny} squares of {sq:g} mm); "
-        "for `wmr calibrate ... --board {cols}x{rows} --square {a.square}`".replace("{cols}", str(cols))
-        .replace("{rows}", str(rows))
-        .replace("{a.square}", str(a.square)),
-        "",
+        [
+            f"checkerboard {cols}x{rows} inner corners ({nx}x{ny} squares of {sq:g} mm); "
+            f"for `wmr calibrate ... --board {cols}x{rows} --square {a.square:g}`",
+            print_note(a.out, a.dpi, a.paper, pw, ph),
+        ],
     )
     return _save(fig, a.out, a.dpi)
 
@@ -208,8 +237,11 @@ def cmd_charuco(a: argparse.Namespace) -> str:
     _caption(
         ax,
         pw,
-        f"ChArUco {cols}x{rows} squares of {sq:g} mm, markers {ml:g} mm, {a.dictionary}",
-        f"\nraster image at {a.dpi} dpi",
+        [
+            f"ChArUco {cols}x{rows} squares of {sq:g} mm, markers {ml:g} mm, {a.dictionary}; "
+            f"the board is an image at {a.dpi} dpi",
+            print_note(a.out, a.dpi, a.paper, pw, ph),
+        ],
     )
     return _save(fig, a.out, a.dpi)
 

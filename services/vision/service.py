@@ -119,8 +119,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--calibration",
-        default=SIM_CALIBRATION,
-        help="OpenCV YAML from `wmr calibrate` (default 'sim': the simulated camera at the frame's size)",
+        help="OpenCV YAML from `wmr calibrate`, needed for a camera or a recording; 'sim': the simulated "
+        "camera at the frames' size (the default for --source zenoh)",
     )
     add_tracker_args(p)
     p.add_argument("--output", metavar="CSV", help="write one row per frame; offline (no zenoh) unless --publish")
@@ -135,7 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _csv_row(m: Measurement) -> list[str]:
-    if m.lost:
+    if m.lost or not all(math.isfinite(v) for v in (m.x, m.y, m.theta, m.quality)):
         return [f"{m.stamp:.6f}", "", "", "", str(m.marker_id), "0"]
     return [f"{m.stamp:.6f}", f"{m.x:.6f}", f"{m.y:.6f}", f"{m.theta:.6f}", str(m.marker_id), f"{m.quality:.4f}"]
 
@@ -158,15 +158,33 @@ class CsvOut:
 
 
 class Tracking:
-    """The tracker plus what the service reports; builds the tracker at the first frame's size
-    when the calibration is the simulated camera."""
+    """The tracker plus what the service reports. The tracker fits the frames' size: the
+    simulated camera at that size, or the calibration's camera scaled to it when only the
+    resolution differs (``note`` says so, once); frames of another aspect ratio are lost."""
 
-    def __init__(self, calibration: str, cfg: TrackerConfig) -> None:
+    def __init__(self, calibration: str, cfg: TrackerConfig, note: Callable[[str], None] | None = None) -> None:
         self.calibration = calibration
         self.cfg = cfg
-        self.tracker: MarkerTracker | None = None
-        if calibration != SIM_CALIBRATION:
-            self.tracker = MarkerTracker(load_camera(calibration), cfg)
+        self.note = note or (lambda text: log.warning("%s", text))
+        self.noted: set[tuple[int, int]] = set()
+        self.base: Camera | None = None if calibration == SIM_CALIBRATION else load_camera(calibration)
+        self.tracker: MarkerTracker | None = None if self.base is None else MarkerTracker(self.base, cfg)
+
+    def _camera_for(self, w: int, h: int) -> Camera | None:
+        """The camera for w x h frames, or None (noted) if the calibration cannot fit them."""
+        if self.base is None:
+            return load_camera(SIM_CALIBRATION, w, h)
+        try:
+            cam = self.base.for_frames(w, h)
+        except ConfigError as exc:
+            if (w, h) not in self.noted:
+                self.noted.add((w, h))
+                self.note(f"{exc}; these frames are lost")
+            return None
+        if cam is not self.base and (w, h) not in self.noted:
+            self.noted.add((w, h))
+            self.note(scaled_note(self.base, w, h))
+        return cam
 
     def process(self, img: NDArray[np.uint8] | None, stamp: float) -> Measurement:
         if img is None:
@@ -175,12 +193,14 @@ class Tracking:
                 return Measurement(stamp, 0.0, 0.0, 0.0, True, 0.0, -1, "unreadable frame")
             return t._lost(stamp, "unreadable frame", -1)
         h, w = img.shape[:2]
-        if self.calibration == SIM_CALIBRATION and (
-            self.tracker is None or (self.tracker.cam.width, self.tracker.cam.height) != (w, h)
-        ):
-            self.tracker = MarkerTracker(load_camera(SIM_CALIBRATION, w, h), self.cfg)
+        if self.tracker is None or (self.tracker.cam.width, self.tracker.cam.height) != (w, h):
+            cam = self._camera_for(w, h)
+            if cam is not None:
+                old, self.tracker = self.tracker, MarkerTracker(cam, self.cfg)
+                if old is not None:
+                    self.tracker.counts = old.counts
         assert self.tracker is not None
-        return self.tracker.process(img, stamp)
+        return self.tracker.process(img, stamp)  # frames it cannot fit come back lost, with the reason
 
     @property
     def counts(self) -> dict[str, int]:
@@ -191,9 +211,29 @@ class Tracking:
         return self.tracker.cam if self.tracker else None
 
 
+def scaled_note(cam: Camera, w: int, h: int) -> str:
+    return (
+        f"the calibration is for {cam.width}x{cam.height} px, the frames are {w}x{h} px: "
+        f"its intrinsics are scaled by {w / cam.width:.4g}"
+    )
+
+
+def resolve_calibration(a: argparse.Namespace) -> str:
+    """--calibration, or 'sim' for the simulated camera's zenoh frames; a camera or a recording
+    needs its own calibration (the simulated camera's would give wrong poses, silently)."""
+    if a.calibration:
+        return str(a.calibration)
+    if kind_of(a.source) == "zenoh":
+        return SIM_CALIBRATION
+    raise ConfigError(
+        f"--source {a.source}: --calibration cam.yaml (from `wmr calibrate`) is needed for a real camera or "
+        "a recording; --calibration sim only if these are the simulated camera's frames"
+    )
+
+
 def run_offline(a: argparse.Namespace, cfg: TrackerConfig) -> int:
     src = open_source(a.source, a.fps, a.latency)
-    tracking = Tracking(a.calibration, cfg)
+    tracking = Tracking(a.calibration, cfg, lambda text: print(f"wmr vision: note: {text}", file=sys.stderr))
     out = CsvOut(a.output)
     n = lost = 0
     reasons: dict[str, int] = {}
@@ -268,7 +308,7 @@ class Service:
         self.seq += 1
         ok = all(math.isfinite(v) for v in (m.x, m.y, m.theta, m.quality)) and m.stamp >= 0
         pose = Pose(
-            stamp=max(m.stamp, 0.0),
+            stamp=m.stamp if math.isfinite(m.stamp) and m.stamp >= 0 else 0.0,
             seq=self.seq,
             x=m.x if ok else 0.0,
             y=m.y if ok else 0.0,
@@ -387,10 +427,15 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = tracker_config(a)
         cv2.setNumThreads(max(a.threads, 0))
+        size = None
         if kind_of(a.source) != "zenoh":
-            open_source(a.source, a.fps, a.latency).close()  # an unreadable source fails here, clearly
+            src = open_source(a.source, a.fps, a.latency)  # an unreadable source fails here, clearly
+            size = src.first_size()
+            src.close()
+        a.calibration = resolve_calibration(a)
         if a.calibration != SIM_CALIBRATION:
-            MarkerTracker(load_camera(a.calibration), cfg)  # a bad calibration fails here
+            cam = load_camera(a.calibration)  # a bad calibration fails here
+            MarkerTracker(cam if size is None else cam.for_frames(*size), cfg)  # so does one for other frames
         if a.output and not a.publish:
             if kind_of(a.source) == "zenoh":
                 raise ConfigError(

@@ -56,6 +56,10 @@ class FrameSource:
     def frames(self) -> Iterator[Frame]:
         raise NotImplementedError
 
+    def first_size(self) -> tuple[int, int] | None:
+        """(width, height) of the first readable frame, px; None if there is none."""
+        return None
+
     def close(self) -> None:
         pass
 
@@ -66,6 +70,13 @@ class FolderSource(FrameSource):
         if not self.files:
             raise ConfigError(f"source {folder}: no images ({', '.join(sorted(IMAGE_EXTS))}) in the folder")
         self.fps = fps
+
+    def first_size(self) -> tuple[int, int] | None:
+        for p in self.files:
+            img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+            if img is not None:
+                return int(img.shape[1]), int(img.shape[0])
+        return None
 
     def frames(self) -> Iterator[Frame]:
         for i, p in enumerate(self.files):
@@ -101,6 +112,9 @@ class VideoSource(FrameSource):
         self.first_stamp = time.time() - latency_s
         self.spec = spec
         self._stop = threading.Event()
+
+    def first_size(self) -> tuple[int, int] | None:
+        return None if self.first is None else (int(self.first.shape[1]), int(self.first.shape[0]))
 
     def frames(self) -> Iterator[Frame]:
         if not self.live:

@@ -147,51 +147,72 @@ def _sample(g: NDArray[np.uint8], p: F64) -> float:
     return float(g[y - 1 : y + 2, x - 1 : x + 2].mean())
 
 
-def floor_from_checkerboard(cam: Camera, img: NDArray[Any], cols: int, rows: int, square: float) -> FloorResult:
-    """The world frame from a checkerboard lying on the floor.
+def checkerboard_symmetric(cols: int, rows: int) -> bool:
+    """Whether a board of ``cols`` x ``rows`` inner corners looks the same turned by 180 degrees
+    (both counts even or both odd), so that no view of it tells its two ends apart."""
+    return (cols + rows) % 2 == 0
 
-    Whatever end OpenCV's corner order starts at, the frame is: origin at the inner corner at
-    the board's *black end* (the end of the rows whose outer corner squares are black), x
-    along the rows of ``cols`` corners towards the white end, y along the board's other side
-    into the board, z up towards the camera (right-handed). Needs one even and one odd count
-    (e.g. 9x6) so the two ends differ; otherwise the start end is OpenCV's and a warning says so.
+
+def floor_from_checkerboard(cam: Camera, img: NDArray[Any], cols: int, rows: int, square: float) -> FloorResult:
+    """The world frame from a checkerboard lying on the floor, the same whatever end OpenCV's
+    corner order starts at and whichever way the board is turned.
+
+    The board needs one odd and one even count of inner corners (9x6 and 6x9 are the same
+    board): along the odd-count side the two ends differ, one has black outer corner squares
+    (the *black end*), the other white ones. The frame: origin at the inner corner at the black
+    end, x along the odd-count side toward the white end, y along the even-count side into the
+    board, z up toward the camera (right-handed). A 180-degree-symmetric board (both counts
+    even or both odd) cannot fix the frame and is refused, as is a view where the two ends
+    cannot be told apart.
     """
+    if checkerboard_symmetric(cols, rows):
+        better = f"{cols}x{rows + 1}" if rows + 1 != cols else f"{cols}x{rows - 1}"
+        raise ConfigError(
+            f"a {cols}x{rows} checkerboard looks the same turned by 180 degrees, so its corners cannot fix the "
+            f"world frame; use one odd and one even count of inner corners, e.g. --board {better} or 9x6 "
+            "(or a marker: --marker-id, --marker-size)"
+        )
     g = gray_of(img)
     found = find_checkerboard(g, cols, rows)
     if found is None:
         raise ConfigError(f"no {cols}x{rows} checkerboard found in the floor image")
-    grid = found.reshape(rows, cols, 2)
-    warning = ""
+    grid = found.reshape(rows, cols, 2)  # grid[r, c]: OpenCV's order, rows of ``cols`` corners
+    if cols % 2 == 0:
+        grid = grid.transpose(1, 0, 2)  # the odd count along the second index
+    n_even, n_odd = grid.shape[:2]
 
-    # the outer corner squares beyond each end of the first and last row
-    def beyond(r: int, c: int, dr: int, dc: int) -> F64:
-        p = grid[r, c]
-        step_c = grid[r, c] - grid[r, c - dc]
+    def beyond(r: int, c: int) -> float:
+        """Grey level of the outer corner square diagonally beyond the corner grid[r, c]."""
+        dr, dc = (1 if r else -1), (1 if c else -1)  # outward
         step_r = grid[r, c] - grid[r - dr, c]
-        return p + (step_c + step_r) / 2
+        step_c = grid[r, c] - grid[r, c - dc]
+        return _sample(g, grid[r, c] + (step_r + step_c) / 2)
 
-    start = np.nanmean([_sample(g, beyond(0, 0, -1, -1)), _sample(g, beyond(rows - 1, 0, 1, -1))])
-    end = np.nanmean([_sample(g, beyond(0, cols - 1, -1, 1)), _sample(g, beyond(rows - 1, cols - 1, 1, 1))])
-    if (cols + rows) % 2 == 0:
-        warning = (
-            f"a {cols}x{rows} board looks the same from both ends: the origin is at OpenCV's first corner; "
-            "use one even and one odd count (e.g. 9x6) for a frame that does not depend on the detection"
+    start = np.nanmean([beyond(0, 0), beyond(n_even - 1, 0)])
+    end = np.nanmean([beyond(0, n_odd - 1), beyond(n_even - 1, n_odd - 1)])
+    (x0, y0), (x1, y1) = np.floor(grid.reshape(-1, 2).min(axis=0)), np.ceil(grid.reshape(-1, 2).max(axis=0))
+    lo, hi = np.percentile(g[max(int(y0), 0) : int(y1) + 1, max(int(x0), 0) : int(x1) + 1], (5, 95))
+    contrast = float(hi - lo)  # black against white squares inside the board
+    if not (math.isfinite(start) and math.isfinite(end)) or abs(start - end) < max(0.25 * contrast, 10.0):
+        raise ConfigError(
+            "cannot tell the checkerboard's black end from its white end in the floor image: the whole board, "
+            "its outer squares included, must be in view and evenly lit"
         )
-    elif math.isfinite(start) and math.isfinite(end) and start > end:
-        grid = grid[::-1, ::-1]  # OpenCV started at the white end: turn the order by 180 degrees
+    if start > end:
+        grid = grid[:, ::-1]  # the order started at the white end
     img_pts = grid.reshape(-1, 2)
-    obj = board_points(cols, rows, square)
+    obj = board_points(n_odd, n_even, square)
     rvec, tvec, rms = _solve(cam, obj, img_pts)
-    if _camera_z(rvec, tvec) < 0:  # y ran the other way: take the other black-end corner as origin
+    if _camera_z(rvec, tvec) < 0:  # y ran out of the board: the other black-end corner is the origin
         obj = obj.copy()
-        obj[:, 1] = (rows - 1) * square - obj[:, 1]
+        obj[:, 1] = (n_even - 1) * square - obj[:, 1]
         rvec, tvec, rms = _solve(cam, obj, img_pts)
     world = (
         f"checkerboard {cols}x{rows} inner corners, {square * 1000:g} mm squares: origin at the inner corner at "
-        f"the black end, x along the rows of {cols} corners toward the white end, y along the {rows}-corner "
-        "side into the board, z up"
+        f"the black end (its outer corner squares black), x along the {n_odd}-corner side toward the white end, "
+        f"y along the {n_even}-corner side into the board, z up"
     )
-    return FloorResult(cam.with_pose(rvec, tvec, world), rms, world, warning)
+    return FloorResult(cam.with_pose(rvec, tvec, world), rms, world)
 
 
 def floor_from_marker(cam: Camera, img: NDArray[Any], dict_name: str, marker_id: int, size: float) -> FloorResult:

@@ -37,15 +37,19 @@ class Camera:
         if not (isinstance(self.width, int) and isinstance(self.height, int) and self.width > 0 and self.height > 0):
             raise ConfigError(f"camera image size must be positive whole numbers, got {self.width}x{self.height}")
         K = np.asarray(self.K, dtype=float)
-        if K.shape != (3, 3) or not np.isfinite(K).all():
-            raise ConfigError(f"camera_matrix must be a finite 3x3 matrix, got shape {K.shape}")
+        if K.shape != (3, 3):
+            raise ConfigError(f"camera_matrix must be 3x3, got shape {K.shape}")
+        if not np.isfinite(K).all():
+            raise ConfigError(f"camera_matrix must be finite, got {K.tolist()}")
         if K[0, 0] <= 0 or K[1, 1] <= 0 or abs(K[2, 2] - 1.0) > 1e-9 or np.any(K[1:, 0] != 0) or K[2, 1] != 0:
             raise ConfigError(
                 f"camera_matrix must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, got {K.tolist()}"
             )
         d = np.asarray(self.dist, dtype=float).reshape(-1)
-        if d.size not in DIST_LENGTHS or not np.isfinite(d).all():
-            raise ConfigError(f"distortion_coefficients must be {DIST_LENGTHS} finite numbers, got {d.size}")
+        if d.size not in DIST_LENGTHS:
+            raise ConfigError(f"distortion_coefficients must be 4, 5, 8, 12 or 14 numbers, got {d.size}")
+        if not np.isfinite(d).all():
+            raise ConfigError(f"distortion_coefficients must be finite, got {d.tolist()}")
         object.__setattr__(self, "K", K)
         object.__setattr__(self, "dist", d)
         if (self.rvec is None) != (self.tvec is None):
@@ -54,8 +58,10 @@ class Camera:
             v = getattr(self, name)
             if v is not None:
                 a = np.asarray(v, dtype=float).reshape(-1)
-                if a.size != 3 or not np.isfinite(a).all():
-                    raise ConfigError(f"{name} must be 3 finite numbers, got {a.size}")
+                if a.size != 3:
+                    raise ConfigError(f"{name} must be 3 numbers, got {a.size}")
+                if not np.isfinite(a).all():
+                    raise ConfigError(f"{name} must be finite, got {a.tolist()}")
                 object.__setattr__(self, name, a)
 
     # --- derived ---
@@ -97,6 +103,20 @@ class Camera:
         K[0, 2] += 0.5 * sx - 0.5
         K[1, 2] += 0.5 * sy - 0.5
         return Camera(width, height, K, self.dist, self.rvec, self.tvec, self.world)
+
+    def for_frames(self, width: int, height: int) -> Camera:
+        """This camera for frames of ``width`` x ``height`` px: itself, or scaled if only the
+        resolution differs (same aspect ratio within 1 %); ConfigError if the aspect ratio differs
+        (a crop or another sensor mode, which no scaling makes right)."""
+        if (width, height) == (self.width, self.height):
+            return self
+        sx, sy = width / self.width, height / self.height
+        if abs(sx / sy - 1.0) > 0.01:
+            raise ConfigError(
+                f"the frames are {width}x{height} px but the calibration is for {self.width}x{self.height} px, "
+                "another aspect ratio: calibrate the camera at the resolution it records at"
+            )
+        return self.scaled(width, height)
 
     def with_pose(self, rvec: F64, tvec: F64, world: str = "") -> Camera:
         return Camera(self.width, self.height, self.K, self.dist, rvec, tvec, world or self.world)
@@ -154,31 +174,52 @@ class Camera:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], where: str = "calibration") -> Camera:
+        """The camera in ``d`` (the fields of :meth:`to_dict`); ConfigError naming ``where`` and the
+        field if one is missing, of the wrong shape or not finite."""
         for k in ("image_width", "image_height", "camera_matrix"):
             if k not in d or d[k] is None:
                 raise ConfigError(f"{where}: missing {k}")
         try:
-            w, h = int(d["image_width"]), int(d["image_height"])
-        except (TypeError, ValueError):
-            raise ConfigError(f"{where}: image_width/image_height must be whole numbers") from None
-        K = np.asarray(d["camera_matrix"], dtype=float)
-        if K.shape != (3, 3):
-            raise ConfigError(f"{where}: camera_matrix must be 3x3, got shape {K.shape}")
-        dist = d.get("distortion_coefficients")
-        dist_a = np.zeros(5) if dist is None else np.asarray(dist, dtype=float).reshape(-1)
-        rvec, tvec = d.get("rvec"), d.get("tvec")
-        try:
-            return cls(
-                w,
-                h,
-                K,
-                dist_a,
-                None if rvec is None else np.asarray(rvec, float),
-                None if tvec is None else np.asarray(tvec, float),
-                str(d.get("world") or ""),
-            )
+            w, h = _whole(d, "image_width"), _whole(d, "image_height")
+            K = _numbers(d, "camera_matrix", ((3, 3),), "3x3")
+            dist = d.get("distortion_coefficients")
+            dist_a = np.zeros(5) if dist is None else _numbers(d, "distortion_coefficients", None, "1xN")
+            if dist_a.ndim > 2 or (dist_a.ndim == 2 and min(dist_a.shape) != 1):
+                raise ConfigError(f"distortion_coefficients must be 1xN or Nx1, got shape {dist_a.shape}")
+            vec = ((3,), (3, 1), (1, 3))
+            rvec = None if d.get("rvec") is None else _numbers(d, "rvec", vec, "3x1 (a Rodrigues vector)")
+            tvec = None if d.get("tvec") is None else _numbers(d, "tvec", vec, "3x1")
+            if d.get("camera_height_m") is not None:
+                _numbers(d, "camera_height_m", ((),), "a number")
+            return cls(w, h, K, dist_a, rvec, tvec, str(d.get("world") or ""))
         except ConfigError as exc:
             raise ConfigError(f"{where}: {exc}") from None
+
+
+def _whole(d: dict[str, Any], name: str) -> int:
+    """``d[name]`` as a positive whole number (a float such as 640.0 from a file counts)."""
+    v = d[name]
+    if isinstance(v, (bool, str)) or not isinstance(v, (int, float, np.integer, np.floating)):
+        raise ConfigError(f"{name} must be a positive whole number, got {v!r}")
+    if not math.isfinite(float(v)) or float(v) != int(v) or int(v) <= 0:
+        raise ConfigError(f"{name} must be a positive whole number, got {v!r}")
+    return int(v)
+
+
+def _numbers(d: dict[str, Any], name: str, shapes: tuple[tuple[int, ...], ...] | None, what: str) -> F64:
+    """``d[name]`` as a finite float array of one of ``shapes`` (any shape for None)."""
+    v = d[name]
+    if isinstance(v, (str, bytes, bool)):
+        raise ConfigError(f"{name} must be numbers ({what}), got {v!r}")
+    try:
+        a = np.asarray(v, dtype=float)
+    except (TypeError, ValueError):  # a ragged or nested list, text among the numbers
+        raise ConfigError(f"{name} must be numbers ({what}), got {v!r}") from None
+    if shapes is not None and a.shape not in shapes:
+        raise ConfigError(f"{name} must be {what}, got shape {a.shape}")
+    if not np.isfinite(a).all():
+        raise ConfigError(f"{name} must be finite, got {a.tolist()}")
+    return a
 
 
 def look_down_pose(height_m: float, x: float = 0.0, y: float = 0.0) -> tuple[F64, F64]:

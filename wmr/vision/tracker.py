@@ -83,7 +83,8 @@ class TrackerConfig:
 
 @dataclass(frozen=True)
 class Measurement:
-    """One frame's result. When ``lost``, x, y, theta are the last accepted pose (not valid)."""
+    """One frame's result. When ``lost``, x, y, theta are the last accepted pose (not valid);
+    when not lost, x, y, theta and quality are finite."""
 
     stamp: float
     x: float
@@ -303,11 +304,13 @@ class MarkerTracker:
             return self._lost(stamp, "ray misses the marker plane", cfg.marker_id)
         x, y, yaw, size_err, shape_err = sq
         theta = wrap(yaw + cfg.yaw_offset)
+        quality = quality_of(size_err, shape_err)
+        if not all(math.isfinite(v) for v in (stamp, x, y, theta, size_err, shape_err, quality)):
+            # a degenerate square (corners on one line, a ray grazing the plane): never a pose
+            return self._lost(stamp, "non-finite pose", cfg.marker_id, corners)
         self.last_corners = corners
         self.counts["seen"] += 1
-        m = Measurement(
-            stamp, x, y, theta, False, quality_of(size_err, shape_err), cfg.marker_id, "", corners, size_err, shape_err
-        )
+        m = Measurement(stamp, x, y, theta, False, quality, cfg.marker_id, "", corners, size_err, shape_err)
         if self.last is not None and not self._plausible(m, self.last):
             self.pending += 1
             if self.pending < cfg.reacquire_after:
