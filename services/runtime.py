@@ -27,7 +27,7 @@ import zenoh
 
 from wmr import keys
 from wmr.errors import ConfigError
-from wmr.messages import CommandReply, Message, decode, encode
+from wmr.messages import CommandEvent, CommandReply, Message, decode, encode
 
 log = logging.getLogger("wmr")
 
@@ -129,6 +129,7 @@ class Node:
     rejected: Counter[str] = field(default_factory=Counter)  #: bad inputs per key
     _keep: list[Any] = field(default_factory=list)
     _commands: set[str] = field(default_factory=set)
+    _events: Callable[[Message], None] | None = None
 
     def key(self, suffix: str) -> str:
         return keys.key(self.robot, suffix)
@@ -174,12 +175,14 @@ class Node:
         key = self.key(suffix)
 
         async def answer(query: zenoh.Query, payload: bytes) -> None:
+            parsed: dict[str, Any] = {}
             try:
                 req = decode(kind, payload or b"{}")
             except (msgspec.DecodeError, msgspec.ValidationError) as exc:
                 self.reject(key, str(exc))
                 reply = CommandReply(ok=False, error=f"bad {kind.__name__}: {exc}")
             else:
+                parsed = msgspec.to_builtins(req)
                 try:
                     out = handler(req)
                     reply = await out if asyncio.iscoroutine(out) else out  # type: ignore[assignment]
@@ -187,6 +190,7 @@ class Node:
                     reply = CommandReply(ok=False, error=str(exc))
             query.reply(query.key_expr, encode(reply), encoding=zenoh.Encoding.APPLICATION_JSON)
             query.drop()
+            self._announce(suffix, parsed, reply)
 
         def on_query(query: zenoh.Query) -> None:  # zenoh thread
             payload = query.payload.to_bytes() if query.payload is not None else b""
@@ -194,6 +198,24 @@ class Node:
 
         self._keep.append(self.session.declare_queryable(key, on_query))
         self._commands.add(key)
+
+    def _announce(self, suffix: str, request: dict[str, Any], reply: CommandReply) -> None:
+        """Publish what was just answered on ``events`` (a publisher declared on first use)."""
+        if self._events is None:
+            self._events = self.publisher("events")
+        try:
+            self._events(
+                CommandEvent(
+                    stamp=time.time(),
+                    service=self.name,
+                    command=suffix,
+                    request=request,
+                    ok=reply.ok,
+                    error=reply.error,
+                )
+            )
+        except (ValueError, zenoh.ZError) as exc:  # the reply went out; an event that cannot is only logged
+            log.warning("%s: could not publish the event of %s: %s", self.name, suffix, exc)
 
     def refuse_unknown(self, group: str) -> None:
         """Answer any query under ``<group>/`` that no queryable of this node serves with

@@ -43,6 +43,7 @@ from services.runtime import Node, ZenohSettings, query, serve
 from wmr import keys
 from wmr.errors import ConfigError
 from wmr.messages import (
+    CommandEvent,
     CommandReply,
     ControllerStatus,
     Empty,
@@ -419,6 +420,44 @@ async def test_estop_refuses_start_until_clear(
     assert estop_status and all(s.state == "estop" for s in estop_status if s.stamp > first)
     again = tracking(bot.cmds_after(t_restart))
     assert again and again[-1].reason == "track" and bot.status[-1].state == "running"
+
+
+async def test_every_answered_command_is_published_as_an_event(
+    zenoh_router: str, zenoh_client: zenoh.Session, cfg: ControllerConfig
+) -> None:
+    events: list[CommandEvent] = []
+    sub = zenoh_client.declare_subscriber(
+        k("events"), lambda s: events.append(decode(CommandEvent, s.payload.to_bytes()))
+    )
+    try:
+        async with service(zenoh_router, zenoh_client, cfg):
+            assert (await ask(zenoh_client, "controller/start", StartRequest(trajectory="circle"))).ok
+            assert (await ask(zenoh_client, "controller/estop", Empty())).ok
+            assert not (await ask(zenoh_client, "controller/start", StartRequest(trajectory="eight"))).ok
+            assert (await ask(zenoh_client, "controller/clear", Empty())).ok
+            await asyncio.to_thread(
+                lambda: list(zenoh_client.get(k("controller/gains"), payload=b"garbage", timeout=2))
+            )
+            for _ in range(40):
+                if any(e.error.startswith("bad ") for e in events):  # the last one is in
+                    break
+                await asyncio.sleep(0.05)
+    finally:
+        sub.undeclare()
+    events = events[
+        next(i for i, e in enumerate(events) if e.command == "controller/start") :
+    ]  # after the fixture's probe
+    assert [(e.command, e.ok) for e in events] == [
+        ("controller/start", True),
+        ("controller/estop", True),
+        ("controller/start", False),
+        ("controller/clear", True),
+        ("controller/gains", False),
+    ]
+    assert all(e.service == "controller" and e.stamp > 0 for e in events)
+    assert events[0].request["trajectory"] == "circle" and events[2].request["trajectory"] == "eight"
+    assert "emergency stop" in events[2].error
+    assert events[4].request == {} and events[4].error.startswith("bad ")
 
 
 async def test_bad_start_and_gains_changes(

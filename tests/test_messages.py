@@ -33,6 +33,9 @@ SAMPLES: dict[type[m.Message], m.Message] = {
     m.SetDisturbance: m.SetDisturbance(name="realistic"),
     m.ResetPose: m.ResetPose(x=0.9, y=-0.1, theta=1.57),
     m.CommandReply: m.CommandReply(ok=False, error="unknown controller 'x'", detail={"a": 1}),
+    m.CommandEvent: m.CommandEvent(
+        stamp=1.7e9, service="controller", command="controller/gains", request={"params": {"lambda1": 3.0}}, ok=True
+    ),
 }
 
 

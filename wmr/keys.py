@@ -58,6 +58,8 @@ KEYS: tuple[KeySpec, ...] = (
             "disturbance profile from now on"),
     KeySpec("sim/unplug", "query", "simulator --serial", "on demand", m.UnplugSerial,
             "unplug the emulated MCU's serial port for a while, then plug in a new one"),
+    KeySpec("events", "pub", "every service with commands", "after each command it answers", m.CommandEvent,
+            "the command, its request and whether it was accepted (for recordings and dashboards)"),
     KeySpec("alive/<service>", "liveliness", "every service", "while the process lives", None,
             "liveliness token; gone within ~1 s of a crash"),
 )  # fmt: skip

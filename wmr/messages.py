@@ -212,6 +212,18 @@ class CommandReply(Message, frozen=True):
     detail: dict[str, Any] = {}
 
 
+class CommandEvent(Message, frozen=True):
+    """A command a service answered, published after its reply, so recordings and dashboards
+    see when the operator started, stopped or changed something and whether it took."""
+
+    stamp: Stamp  #: when the reply was sent
+    service: str  #: who answered, e.g. "controller"
+    command: str  #: the query's key suffix, e.g. "controller/start"
+    request: dict[str, Any] = {}  #: the request as parsed (empty if it could not be)
+    ok: bool = True
+    error: str = ""  #: why it was refused (empty if ok)
+
+
 MESSAGES: tuple[type[Message], ...] = (
     Pose,
     WheelCommand,
@@ -228,6 +240,7 @@ MESSAGES: tuple[type[Message], ...] = (
     ResetPose,
     UnplugSerial,
     CommandReply,
+    CommandEvent,
 )
 
 T = TypeVar("T", bound=Message)
