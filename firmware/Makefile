@@ -23,7 +23,8 @@ avr: | $(BUILD)
 	@$(MAKE) --no-print-directory -f avr.mk ARDUINO_MK=$(ARDUINO_MK) OBJDIR=$(abspath $(BUILD))/avr \
 		> $(BUILD)/avr.log 2>&1 || { cat $(BUILD)/avr.log; echo "AVR build FAILED"; exit 1; }
 	@if grep -E "wmr_dob_fw/[^ ]*:[0-9]+:[0-9]+: warning" $(BUILD)/avr.log; then echo "AVR build: warnings in our code"; exit 1; fi
-	@echo "AVR build (Uno, ATmega328P): $$(grep -E '^(Program|Data):' $(BUILD)/avr.log | tr -s ' ' | tr '\n' ' ')"
+	@echo "AVR build (Uno, ATmega328P): $$(avr-size --mcu=atmega328p -C --format=avr $(BUILD)/avr/wmr_dob_fw.elf \
+		| grep -E '^(Program|Data):' | tr -s ' ' | tr '\n' ' ')"
 
 $(BUILD)/%.o: $(SRC)/%.cpp $(wildcard $(SRC)/*.h) | $(BUILD)
 	$(CXX) $(CXXFLAGS) -c $< -o $@
