@@ -130,6 +130,7 @@ class Node:
     _keep: list[Any] = field(default_factory=list)
     _commands: set[str] = field(default_factory=set)
     _events: Callable[[Message], None] | None = None
+    closed: bool = False  #: set when the service shuts down: no more handlers run
 
     def key(self, suffix: str) -> str:
         return keys.key(self.robot, suffix)
@@ -142,7 +143,8 @@ class Node:
         self._keep.append(pub)
 
         def put(msg: Message) -> None:
-            pub.put(encode(msg))
+            if not self.closed:  # a late callback during shutdown: the publisher may be gone
+                pub.put(encode(msg))
 
         return put
 
@@ -237,9 +239,16 @@ class Node:
         self._keep.append(self.session.declare_queryable(prefix + "**", on_query))
 
     def hand_over(self, fn: Callable[..., Any], *args: Any) -> None:
-        """From a zenoh thread: run ``fn(*args)`` on the event loop (dropped once it closed)."""
+        """From a zenoh thread: run ``fn(*args)`` on the event loop (dropped once it closed, or
+        once the node is shutting down: a sample queued before the shutdown must not reach a
+        handler whose publishers are already gone)."""
+
+        def run() -> None:
+            if not self.closed:
+                fn(*args)
+
         with contextlib.suppress(RuntimeError):
-            self.loop.call_soon_threadsafe(fn, *args)
+            self.loop.call_soon_threadsafe(run)
 
     def reject(self, key: str, reason: str) -> None:
         self.rejected[key] += 1
@@ -310,6 +319,7 @@ async def serve(
         for t in (task, waiter):
             with contextlib.suppress(asyncio.CancelledError):
                 await t
+        node.closed = True
         token.undeclare()
         for entity in reversed(node._keep):
             with contextlib.suppress(Exception):
