@@ -214,6 +214,7 @@ class Dashboard:
             trajectory_params=trajectory_params,
             controller=controller,
             controller_params=controller_params,
+            replace=True,  # the operator pressed Start with the running run in view
         )
         reply = await self.command("controller/start", req, client)
         if reply.ok:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import bisect
+import contextlib
 import json
 import math
 import sys
@@ -24,7 +25,7 @@ import msgspec
 import numpy as np
 import zenoh
 
-from services.runtime import ZenohSettings, query_sync, zenoh_config
+from services.runtime import ZenohSettings, query_sync, zenoh_config, zenoh_reason
 from wmr import keys
 from wmr.errors import ConfigError
 from wmr.experiment import default_title, json_ready, staged_dir, write_run_files
@@ -169,7 +170,10 @@ def open_session(connect: str) -> zenoh.Session:
     try:
         return zenoh.open(zenoh_config(ZenohSettings(connect=(connect,))))
     except Exception as exc:
-        raise ConfigError(f"cannot reach zenoh at {connect}: {exc}") from None
+        raise ConfigError(
+            f"cannot reach a zenoh router at {connect}: is the stack running (`make run` or `wmr up`)? "
+            f"({zenoh_reason(exc)})"
+        ) from None
 
 
 def check_stack(session: zenoh.Session, robot: str, connect: str) -> bool:
@@ -183,6 +187,42 @@ def check_stack(session: zenoh.Session, robot: str, connect: str) -> bool:
     return "simulator" in alive
 
 
+def controller_busy(session: zenoh.Session, robot: str, wait_s: float = 0.6) -> ControllerStatus | None:
+    """The controller's status if it is in a run (running, or stopped by its deadman), else None.
+
+    The controller publishes its status at least at 10 Hz, so ``wait_s`` sees one."""
+    seen: list[ControllerStatus] = []
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        with contextlib.suppress(msgspec.DecodeError, msgspec.ValidationError):
+            seen.append(decode(ControllerStatus, sample.payload.to_bytes()))
+
+    sub = session.declare_subscriber(keys.key(robot, "controller/status"), on_sample)
+    try:
+        deadline = time.monotonic() + wait_s
+        while not seen and time.monotonic() < deadline:
+            time.sleep(0.02)
+    finally:
+        sub.undeclare()
+    return seen[-1] if seen and seen[-1].state in ("running", "deadman") else None
+
+
+def run_events(statuses: list[ControllerStatus], t0: float) -> tuple[int, float | None]:
+    """(deadman trips, t_run at which the run was replaced by another start or None) from the
+    controller's statuses since ``t0``."""
+    trips, replaced, last = 0, None, None
+    for st in statuses:
+        if st.stamp < t0:
+            continue
+        if last is not None:
+            if st.state == "deadman" and last.state != "deadman":
+                trips += 1
+            if replaced is None and st.t_run < last.t_run - 0.5 and st.state in ("running", "deadman"):
+                replaced = last.t_run  # t_run started again from 0: somebody else's start
+        last = st
+    return trips, replaced
+
+
 def live_run(
     session: zenoh.Session,
     robot: str,
@@ -194,11 +234,14 @@ def live_run(
     force: bool = False,
     quiet: bool = False,
     report: bool = True,
+    replace: bool = False,
 ) -> dict[str, Any]:
     """One run through the stack into ``out`` (run.mcap and the offline files); its metrics.
 
     Ctrl-C during the run stops it and keeps what was recorded: the metrics then say
-    ``"interrupted": True``. Raises ConfigError if the stack refuses a request.
+    ``"interrupted": True``; so do they when another start replaced this run. Raises
+    ConfigError if the stack refuses a request, or if a run is already going and ``replace``
+    is not set (nothing is reset or started then).
     """
     from tqdm import tqdm
 
@@ -206,6 +249,12 @@ def live_run(
 
     cfg = rs.cfg
     pose0 = initial_pose(rs.trajectory, cfg.initial_offset)
+    busy = None if replace else controller_busy(session, robot)
+    if busy is not None:
+        raise ConfigError(
+            f"robot {robot!r} is already in a run ({busy.trajectory} with {busy.controller}, t_run = "
+            f"{busy.t_run:.0f} s): wait for it to end, stop it (the dashboard's Stop), or pass --replace"
+        )
     if simulated:
         ask(session, robot, "sim/disturbance", SetDisturbance(profile=rs.profile.to_dict()))
         ask(session, robot, "sim/payload", SetPayload(mass_kg=cfg.load_kg))
@@ -230,11 +279,18 @@ def live_run(
                 # The controller ends the run by itself shortly after we would: a crashed or
                 # killed script does not leave the robot driving.
                 duration_s=cfg.duration + LIVE_END_MARGIN_S,
+                replace=replace,
             ),
         )
         t0 = float(detail.get("t0", time.time()))
         try:
-            with tqdm(total=round(cfg.duration), unit="s", disable=quiet, file=sys.stderr, leave=False) as bar:
+            with tqdm(
+                total=round(cfg.duration),
+                unit="s",
+                disable=quiet or not sys.stderr.isatty(),
+                file=sys.stderr,
+                leave=False,
+            ) as bar:
                 while (elapsed := time.time() - t0) < cfg.duration:
                     bar.n = min(round(elapsed), bar.total)
                     bar.refresh()
@@ -251,8 +307,24 @@ def live_run(
         run = RunResult(data, wall, bool(np.isfinite(data[:, : COLUMNS.index("saturated")]).all()), {})
         metrics = compute_metrics(run, cfg.settle_s, cfg.robot.wheel_speed_limit)
         metrics["real_time_factor"] = metrics["sim_time_s"] / wall
+        trips, replaced = run_events(got["controller/status"], t0)
+        metrics["deadman_trips"] = trips
+        if replaced is not None:
+            interrupted = True
+            print(
+                f"wmr: another start replaced this run at t_run = {replaced:.1f} s; its figures cover a "
+                "mixed recording (kept as recorded, marked interrupted)",
+                file=sys.stderr,
+            )
+        metrics["replaced_at_t_run_s"] = replaced
         metrics["interrupted"] = interrupted
         metrics["pose_rate_hz"] = poses / wall
+        if trips:
+            print(
+                f"note: the controller's deadman zeroed the wheels {trips} time(s) (poses later than its "
+                "limit: a stalled camera, tracker or machine); see the controller's log",
+                file=sys.stderr,
+            )
         config = {**rs.to_dict(), "live": {"robot": robot, "connect": connect, "simulated": simulated, "t0": t0}}
         rate = metrics["pose_rate_hz"]
         if abs(rate - cfg.control_hz) > 0.1 * cfg.control_hz:
@@ -290,6 +362,7 @@ def run_live(a: argparse.Namespace, cfg: ExperimentConfig) -> int:
             force=a.force,
             quiet=a.quiet,
             report=not a.no_report,
+            replace=getattr(a, "replace", False),
         )
     finally:
         session.close()

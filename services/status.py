@@ -19,7 +19,7 @@ import msgspec
 import zenoh
 
 from services.launcher import DEFAULT_SERVICES
-from services.runtime import DEFAULT_ROUTER, ZenohSettings, zenoh_config
+from services.runtime import DEFAULT_ROUTER, ZenohSettings, zenoh_config, zenoh_reason
 from wmr import keys
 from wmr.messages import ControllerStatus, Message, WheelCommand, WheelState, decode
 
@@ -107,7 +107,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         session = zenoh.open(zenoh_config(ZenohSettings(connect=(a.connect,))))
     except Exception as exc:
-        print(f"wmr status: cannot reach zenoh at {a.connect}: {exc}", file=sys.stderr)
+        print(
+            f"wmr status: cannot reach a zenoh router at {a.connect}: is the stack running (`make run` or "
+            f"`wmr up`)? ({zenoh_reason(exc)})",
+            file=sys.stderr,
+        )
         return 2
     try:
         while True:

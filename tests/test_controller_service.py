@@ -422,6 +422,20 @@ async def test_estop_refuses_start_until_clear(
     assert again and again[-1].reason == "track" and bot.status[-1].state == "running"
 
 
+async def test_a_start_during_a_run_is_refused_unless_it_says_replace(
+    zenoh_router: str, zenoh_client: zenoh.Session, cfg: ControllerConfig
+) -> None:
+    async with service(zenoh_router, zenoh_client, cfg):
+        first = await ask(zenoh_client, "controller/start", StartRequest(trajectory="circle"))
+        assert first.ok
+        again = await ask(zenoh_client, "controller/start", StartRequest(trajectory="eight"))
+        assert not again.ok and "a run is going (circle with dob" in again.error and "replace" in again.error
+        took = await ask(zenoh_client, "controller/start", StartRequest(trajectory="eight", replace=True))
+        assert took.ok and took.detail["trajectory"]["name"] == "eight" and took.detail["t0"] > first.detail["t0"]
+        assert (await ask(zenoh_client, "controller/stop", Empty())).ok
+        assert (await ask(zenoh_client, "controller/start", StartRequest(trajectory="circle"))).ok  # idle again
+
+
 async def test_every_answered_command_is_published_as_an_event(
     zenoh_router: str, zenoh_client: zenoh.Session, cfg: ControllerConfig
 ) -> None:

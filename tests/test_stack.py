@@ -20,7 +20,7 @@ from conftest import Tap, free_port, service_alive, stop_process, wait_until
 
 from services.runtime import ZenohSettings, query_sync, zenoh_config
 from wmr import keys
-from wmr.messages import ControllerStatus, StartRequest, WheelCommand, WheelState
+from wmr.messages import ControllerStatus, Empty, StartRequest, WheelCommand, WheelState
 
 ROBOT = "stack"
 # Wall-clock sensitive: `make test` runs these alone, after the parallel part.
@@ -311,6 +311,27 @@ def test_live_experiment_without_a_stack_fails_cleanly(zenoh_router: str, tmp_pa
     assert not out.exists()
 
 
+def test_a_live_experiment_does_not_take_over_a_run_that_is_going(stack: dict[str, Any]) -> None:
+    session, out = stack["session"], stack["dir"] / "second"
+    assert query_sync(session, keys.key(ROBOT, "controller/start"), StartRequest(trajectory="eight"), timeout=5).ok
+    tap = tap_of(session)
+    started = time.monotonic()
+    done = subprocess.run(
+        [sys.executable, "-m", "wmr", "experiment", "--live", "--robot", ROBOT, "--connect", stack["endpoint"],
+         "--duration", "5", "--out", str(out), "-q"],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert "already in a run (eight with dob" in done.stderr and "--replace" in done.stderr
+    assert not out.exists()
+    # The run that was going goes on, untouched (no reset, no restart): its t_run keeps growing.
+    tap.wait("controller/status", lambda s: s.t_run > 1.5, started, 10, "the first run going on")
+    runs = [m for _, m in tap.since("controller/status", started)]
+    assert all(m.state == "running" and m.trajectory == "eight" for m in runs)
+    assert all(b.t_run >= a.t_run for a, b in itertools.pairwise(runs))
+    assert query_sync(session, keys.key(ROBOT, "controller/stop"), Empty(), timeout=5).ok
+
+
 def test_unknown_commands_are_refused_by_name(stack: dict[str, Any]) -> None:
     from wmr.messages import Empty
 
@@ -323,3 +344,17 @@ def test_unknown_commands_are_refused_by_name(stack: dict[str, Any]) -> None:
         else:
             assert not reply.ok
             assert "unknown command" in reply.error and known in reply.error
+
+
+def test_run_events_count_deadman_trips_and_see_a_replaced_run() -> None:
+    from services.live_experiment import run_events
+
+    def st(stamp: float, state: str, t_run: float) -> ControllerStatus:
+        return ControllerStatus(stamp=stamp, state=state, t_run=t_run)
+
+    ours = [st(9.0, "idle", 0.0), st(10.0, "running", 0.0), st(11.0, "running", 1.0), st(11.3, "deadman", 1.3),
+            st(11.5, "running", 1.5), st(12.0, "deadman", 2.0), st(12.1, "deadman", 2.1),
+            st(13.0, "running", 3.0)]  # fmt: skip
+    assert run_events(ours, t0=10.0) == (2, None)
+    taken = [*ours, st(13.5, "running", 0.2), st(14.0, "running", 0.7)]  # somebody else's start at 13.4
+    assert run_events(taken, t0=10.0) == (2, 3.0)

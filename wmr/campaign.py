@@ -496,7 +496,10 @@ def _row(p: PlannedRun, metrics: Mapping[str, Any]) -> dict[str, Any]:
 def _progress_bar(total: int, enabled: bool) -> Any:
     from tqdm import tqdm
 
-    return tqdm(total=total, unit="run", disable=not enabled, file=sys.stderr, dynamic_ncols=True)
+    # A bar redrawn into a file or pipe is one endless line: bars only on a terminal.
+    return tqdm(
+        total=total, unit="run", disable=not enabled or not sys.stderr.isatty(), file=sys.stderr, dynamic_ncols=True
+    )
 
 
 def _config_summary(cfg: ExperimentConfig) -> dict[str, Any]:

@@ -7,6 +7,7 @@ problem; Ctrl-C exits with 130 after keeping whatever had finished.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -122,7 +123,7 @@ def cmd_experiment(a: argparse.Namespace) -> int:
         return run_live(a, config_from_args(a))
     rs = resolve(config_from_args(a))
     bar = None
-    if not a.quiet:
+    if not a.quiet and sys.stderr.isatty():  # a bar redrawn into a file or pipe is one endless line
         from tqdm import tqdm
 
         bar = tqdm(total=100, unit="%", file=sys.stderr, desc="simulating", leave=False)
@@ -358,6 +359,9 @@ def build_parser() -> argparse.ArgumentParser:
     live.add_argument(
         "--connect", default=os.environ.get("WMR_CONNECT", "tcp/127.0.0.1:7447"), help="zenoh router endpoint"
     )
+    live.add_argument(
+        "--replace", action="store_true", help="take over a run that is already going (refused otherwise)"
+    )
     p.set_defaults(func=cmd_experiment)
 
     c = sub.add_parser("campaign", help="run a matrix of experiments from a TOML file")
@@ -432,6 +436,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
         except KeyboardInterrupt:
             return 130
+        except BrokenPipeError:  # e.g. `wmr status | head -3`
+            with contextlib.suppress(OSError):
+                sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - nothing more reaches the closed pipe
+            return 0
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -164,6 +164,9 @@ class StartRequest(Message, frozen=True):
     #: the controller ends the run by itself this long after t0 (0: runs until
     #: controller/stop). A script sets it so a crashed script cannot leave the robot driving.
     duration_s: Annotated[float, Meta(ge=0, description="s; 0: no end")] = 0.0
+    #: start even if a run is going (it is replaced); false: refused while a run is going, so
+    #: a script cannot take over somebody else's run without saying so
+    replace: bool = False
 
 
 class Empty(Message, frozen=True):

@@ -50,7 +50,7 @@ def compute_metrics(run: RunResult, settle_s: float, wheel_speed_limit: float) -
         "wheel_speed_limit_rad_s": wheel_speed_limit,
         "max_cmd_step_rad_s": _max(step_steady),
         "max_cmd_step_all_rad_s": _max(step),
-        "steady_cmd_total_variation_rad_s": float(np.sum(tv_steady)),
+        "steady_cmd_total_variation_rad_s": float(np.sum(tv_steady)) if tv_steady.size else math.nan,
         "saturation_fraction": float(np.mean(c["saturated"])) if t.size else math.nan,
         "steady_saturation_fraction": float(np.mean(c["saturated"][steady])) if steady.any() else math.nan,
         "observer_rms_error": _rms(obs[steady]),

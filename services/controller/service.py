@@ -574,6 +574,13 @@ class ControllerService:
             return CommandReply(
                 ok=False, error="emergency stop is active: send controller/clear before controller/start"
             )
+        if self.run is not None and not req.replace:
+            t_run = self.clock() - self.run.t0
+            return CommandReply(
+                ok=False,
+                error=f"a run is going ({self.run.trajectory.name} with {self.run.controller.name}, "
+                f"t_run = {t_run:.1f} s): stop it first (controller/stop) or start with replace = true",
+            )
         try:
             traj = make_trajectory(req.trajectory, **req.trajectory_params)
         except ConfigError as exc:

@@ -33,7 +33,7 @@ def make_controller(
     Raises ConfigError naming an unknown controller or parameter, or a bad value.
     """
     if name not in CONTROLLERS:
-        raise ConfigError(f"unknown controller {name!r}; choose one of {sorted(CONTROLLERS)}")
+        raise ConfigError(f"unknown controller {name!r}; choose one of {', '.join(sorted(CONTROLLERS))}")
     params_cls, law_cls, variant, _ = CONTROLLERS[name]
     robot = robot or RobotParams()
     fields = {f.name: f for f in dataclasses.fields(params_cls)}

@@ -42,7 +42,12 @@ def dictionary(name: str) -> cv2.aruco.Dictionary:
     """A predefined ArUco dictionary by name, e.g. ``DICT_4X4_50``."""
     code = getattr(cv2.aruco, name, None) if name.startswith("DICT_") else None
     if not isinstance(code, int):
-        known = sorted(n for n in dir(cv2.aruco) if n.startswith("DICT_"))
+        # OpenCV has some names twice (DICT_APRILTAG_16H5 and _16h5): list each dictionary once
+        by_code: dict[int, str] = {}
+        for n in sorted(dir(cv2.aruco)):
+            if n.startswith("DICT_") and isinstance(getattr(cv2.aruco, n), int):
+                by_code.setdefault(getattr(cv2.aruco, n), n)
+        known = sorted(by_code.values())
         raise ConfigError(f"unknown ArUco dictionary {name!r}; known: {', '.join(known)}")
     return cv2.aruco.getPredefinedDictionary(code)
 
