@@ -13,7 +13,6 @@ import argparse
 import asyncio
 import contextlib
 import ctypes
-import json
 import os
 import signal
 import sys
@@ -264,7 +263,8 @@ class Supervisor:
                     await t
             sub.undeclare()
             router.close()
-        print(json.dumps({c.name: c.last_exit for c in self.children.values()}), "exit codes; stopped.")
+        codes = ", ".join(f"{c.name} {c.last_exit}" for c in self.children.values())
+        print(f"stopped (exit codes: {codes})")
         return 0
 
     def set_alive(self, name: str, alive: bool) -> None:

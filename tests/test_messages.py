@@ -113,5 +113,6 @@ def test_wmr_keys_prints_every_key() -> None:
     out = subprocess.run(
         [sys.executable, "-m", "wmr", "keys", "--robot", "r1"], capture_output=True, text=True, check=True
     ).stdout
+    assert out.splitlines()[0].split()[:3] == ["KEY", "KIND", "MESSAGE"]
     for k in KEYS:
         assert k.key("r1") in out

@@ -325,6 +325,7 @@ def cmd_keys(a: argparse.Namespace) -> int:
     if a.markdown:
         print(markdown(), end="")
         return 0
+    print(f"{'KEY':34s} {'KIND':10s} {'MESSAGE':16s} WRITER; RATE")
     for k in KEYS:
         schema = k.schema.__name__ if k.schema else "-"
         print(f"{k.key(a.robot):34s} {k.kind:10s} {schema:16s} {k.writer}; {k.rate}")
