@@ -25,7 +25,8 @@ import msgspec
 import numpy as np
 import zenoh
 
-from services.runtime import ZenohSettings, query_sync, zenoh_config, zenoh_reason
+from services.router import open_client
+from services.runtime import query_sync
 from wmr import keys
 from wmr.errors import ConfigError
 from wmr.experiment import default_title, json_ready, staged_dir, write_run_files
@@ -164,16 +165,6 @@ def _at(items: list[Any], stamps: list[float], t: float) -> Any:
         return None
     i = bisect.bisect_right(stamps, t) - 1
     return items[max(i, 0)]
-
-
-def open_session(connect: str) -> zenoh.Session:
-    try:
-        return zenoh.open(zenoh_config(ZenohSettings(connect=(connect,))))
-    except Exception as exc:
-        raise ConfigError(
-            f"cannot reach a zenoh router at {connect}: is the stack running (`make run` or `wmr up`)? "
-            f"({zenoh_reason(exc)})"
-        ) from None
 
 
 def check_stack(session: zenoh.Session, robot: str, connect: str) -> bool:
@@ -347,7 +338,7 @@ def place_robot(rs: Resolved, wait: bool) -> None:
 def run_live(a: argparse.Namespace, cfg: ExperimentConfig) -> int:
     rs = resolve(cfg)
     out = Path(a.out)
-    session = open_session(a.connect)
+    session = open_client(a.connect)
     try:
         simulated = check_stack(session, a.robot, a.connect)
         if not simulated:
@@ -394,7 +385,7 @@ class LiveRunner:
         self.session: zenoh.Session | None = None
 
     def __enter__(self) -> LiveRunner:
-        self.session = open_session(self.connect)
+        self.session = open_client(self.connect)
         try:
             check_stack(self.session, self.robot, self.connect)
         except BaseException:

@@ -46,6 +46,7 @@ from mcap.records import Attachment, Channel, DataEnd, Footer, Header, Message, 
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from services.router import zenoh_error_text
 from services.runtime import Node, add_zenoh_args, run_service, zenoh_config, zenoh_settings_from_args
 from wmr import __version__, keys
 from wmr import messages as m
@@ -600,8 +601,7 @@ def format_stats(path: str | os.PathLike[str], stats: dict[str, int], seconds: f
 
 def zenoh_error(exc: Exception) -> ConfigError:
     """A zenoh error (e.g. no router at --connect) as a one-line ConfigError."""
-    text = str(exc).split("  at ", 1)[0].strip()  # drop zenoh's Rust source location
-    return ConfigError(f"zenoh: {text} (is a router running there? see --connect)")
+    return ConfigError(f"zenoh: {zenoh_error_text(exc)} (is a router running there? see --connect)")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -86,6 +86,17 @@ def zenoh_error_text(exc: BaseException, where: bool = True) -> str:
     return " ".join(text.split()).rstrip(".")
 
 
+def open_client(connect: str) -> zenoh.Session:
+    """A client session to the router at ``connect``, or ConfigError saying to start the stack."""
+    try:
+        return zenoh.open(zenoh_config(ZenohSettings(connect=(connect,))))
+    except Exception as exc:  # zenoh.ZError: nothing listens there
+        raise ConfigError(
+            f"cannot reach a zenoh router at {connect}: is the stack running (`make run` or `wmr up`)? "
+            f"({zenoh_error_text(exc)})"
+        ) from None
+
+
 def load_zenoh_file(path: str) -> zenoh.Config:
     """``zenoh.Config.from_file(path)``, or ConfigError "zenoh config PATH: the problem"."""
     try:

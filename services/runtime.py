@@ -118,12 +118,6 @@ def load_config_file(path: str | None) -> dict[str, Any]:
         raise ConfigError(f"config file {path}: {exc}") from None
 
 
-def zenoh_reason(exc: BaseException) -> str:
-    """A zenoh error's first line without the Rust source location it carries."""
-    text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-    return text.split("  at /", 1)[0].split(" at /root/", 1)[0].strip()[:200]
-
-
 @dataclass
 class Node:
     """One service's zenoh session with typed helpers, owned by an asyncio loop."""

@@ -19,8 +19,10 @@ import msgspec
 import zenoh
 
 from services.launcher import DEFAULT_SERVICES
-from services.runtime import DEFAULT_ROUTER, ZenohSettings, zenoh_config, zenoh_reason
+from services.router import open_client
+from services.runtime import DEFAULT_ROUTER
 from wmr import keys
+from wmr.errors import ConfigError
 from wmr.messages import ControllerStatus, Message, WheelCommand, WheelState, decode
 
 
@@ -105,13 +107,9 @@ def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     expect = [s for s in a.expect.split(",") if s]
     try:
-        session = zenoh.open(zenoh_config(ZenohSettings(connect=(a.connect,))))
-    except Exception as exc:
-        print(
-            f"wmr status: cannot reach a zenoh router at {a.connect}: is the stack running (`make run` or "
-            f"`wmr up`)? ({zenoh_reason(exc)})",
-            file=sys.stderr,
-        )
+        session = open_client(a.connect)
+    except ConfigError as exc:
+        print(f"wmr status: {exc}", file=sys.stderr)
         return 2
     try:
         while True:
