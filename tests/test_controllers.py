@@ -369,7 +369,9 @@ def test_make_controller_accepts_numeric_strings() -> None:
 
 def test_pose_latency_delays_the_measured_pose_by_exactly_that_time() -> None:
     # 50 Hz control, 20 ms latency: each step sees the plant as the previous step's truth.
-    run = simulate(ExperimentConfig(disturbance="realistic", duration=4.0, control_hz=50.0, pose_latency_s=0.02))
+    run = simulate(
+        ExperimentConfig(disturbance="realistic", duration=4.0, control_hz=50.0, pose_latency_s=0.02, estimator="none")
+    )
     t, x, y, th = (run.col(c) for c in ("t", "x", "y", "theta"))
     tx, ty, tth = (run.col(c) for c in ("x_true", "y_true", "theta_true"))
     assert t[0] == t[1] == 0.0 and np.allclose(np.diff(t[1:]), 0.02)  # stamped at capture: 0, 0, 0.02, ...

@@ -88,28 +88,68 @@ def add_experiment_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--settle", type=float, default=60.0, help="steady-state metrics from this time on, s (default 60)")
     p.add_argument("--pose-noise-m", type=float, default=0.0, help="std of measured position noise, m (default 0)")
     p.add_argument("--pose-noise-rad", type=float, default=0.0, help="std of measured heading noise, rad (default 0)")
-    p.add_argument("--pose-latency", type=float, default=0.0, help="pose capture-to-command latency, s (default 0)")
+    p.add_argument("--pose-latency", type=float, default=0.0, help="camera capture-to-arrival latency, s (default 0)")
+    cam = p.add_argument_group("camera and estimator")
+    cam.add_argument("--camera-hz", type=float, default=None, help="camera frame rate, Hz (default --control-hz)")
+    cam.add_argument("--pose-jitter", type=float, default=0.0, help="std of a random extra camera delay, s (default 0)")
+    cam.add_argument("--pose-dropout", type=float, default=0.0, help="fraction of camera frames lost (default 0)")
+    cam.add_argument(
+        "--estimator",
+        default="auto",
+        choices=("auto", "ekf", "none"),
+        help="ekf: poses fused with wheel odometry, slip estimated, late poses corrected at their capture "
+        "time; none: the newest camera pose as it came; auto (default): none for a perfect camera at the "
+        "control rate, ekf otherwise",
+    )
+    cam.add_argument(
+        "--est-param", action="append", metavar="KEY=VALUE", help="estimator setting, repeatable (e.g. smooth_s=0.1)"
+    )
+    cam.add_argument(
+        "--config",
+        metavar="FILE",
+        help="TOML of experiment settings (e.g. written by `wmr tune`); flags given on the command line win",
+    )
 
 
-def config_from_args(a: argparse.Namespace) -> Any:
+#: ExperimentConfig field -> argparse dest, for the flags that set one field each
+FLAG_FIELDS = {
+    "trajectory": "trajectory", "controller": "controller", "disturbance": "disturbance",
+    "load_kg": "load_kg", "duration": "duration", "control_hz": "control_hz", "physics_hz": "physics_hz",
+    "seed": "seed", "settle_s": "settle", "pose_noise_m": "pose_noise_m", "pose_noise_rad": "pose_noise_rad",
+    "pose_latency_s": "pose_latency", "camera_hz": "camera_hz", "pose_jitter_s": "pose_jitter",
+    "pose_dropout": "pose_dropout", "estimator": "estimator",
+}  # fmt: skip
+
+
+def config_from_args(a: argparse.Namespace, defaults: dict[str, Any] | None = None) -> Any:
+    """The ExperimentConfig of the flags, on top of ``--config`` (a flag left at its default keeps the file's value).
+
+    ``defaults``: the parser's default per dest (``parser.parse_args([])``-style), to tell a
+    given flag from an untouched one.
+    """
     from wmr.sim import ExperimentConfig
 
-    return ExperimentConfig(
-        trajectory=a.trajectory,
-        trajectory_params=_key_values(a.traj_param, "--traj-param"),
-        controller=a.controller,
-        controller_params=_key_values(a.param, "--param"),
-        disturbance=a.disturbance,
-        load_kg=a.load_kg,
-        duration=a.duration,
-        control_hz=a.control_hz,
-        physics_hz=a.physics_hz,
-        seed=a.seed,
-        settle_s=a.settle,
-        pose_noise_m=a.pose_noise_m,
-        pose_noise_rad=a.pose_noise_rad,
-        pose_latency_s=a.pose_latency,
-    )
+    values: dict[str, Any] = {}
+    config = getattr(a, "config", None)
+    if config:
+        from wmr.tune import load_settings
+
+        values = dict(load_settings(Path(config)))
+    for fld, dest in FLAG_FIELDS.items():
+        v = getattr(a, dest, None)
+        if fld not in values or defaults is None or v != defaults.get(dest):
+            values[fld] = v
+    for fld, dest, flag in (
+        ("trajectory_params", "traj_param", "--traj-param"),
+        ("controller_params", "param", "--param"),
+        ("estimator_params", "est_param", "--est-param"),
+    ):
+        given = _key_values(getattr(a, dest, None), flag)
+        base = values.get(fld) or {}
+        if not isinstance(base, dict):
+            raise ConfigError(f"--config {config}: {fld} must be a table, got {base!r}")
+        values[fld] = {**base, **given}
+    return ExperimentConfig(**values)
 
 
 def cmd_experiment(a: argparse.Namespace) -> int:
@@ -120,8 +160,8 @@ def cmd_experiment(a: argparse.Namespace) -> int:
     if a.live:
         from services.live_experiment import run_live
 
-        return run_live(a, config_from_args(a))
-    rs = resolve(config_from_args(a))
+        return run_live(a, config_from_args(a, a.flag_defaults))
+    rs = resolve(config_from_args(a, a.flag_defaults))
     bar = None
     if not a.quiet and sys.stderr.isatty():  # a bar redrawn into a file or pipe is one endless line
         from tqdm import tqdm
@@ -199,6 +239,63 @@ def cmd_campaign_run(a: argparse.Namespace) -> int:
         return 130
     print(f"wrote {out}/summary.md and {out}/summary.json ({len(rows)} runs)")
     return 0 if all(r.get("finite") for r in rows) else 1
+
+
+def cmd_tune(a: argparse.Namespace) -> int:
+    from wmr.experiment import _write_atomic_text
+    from wmr.tune import TuneSetup, check_setup, settings_toml, tune
+
+    seeds = tuple(range(a.seeds))
+    if a.seeds < 1:
+        raise ConfigError(f"--seeds must be at least 1, got {a.seeds}")
+    for name in ("samples", "rounds", "per_round"):
+        if getattr(a, name) < 0:
+            raise ConfigError(f"--{name.replace('_', '-')} must be zero or more, got {getattr(a, name)}")
+    setup = TuneSetup(
+        camera_hz=a.camera_hz, pose_latency_s=a.pose_latency, pose_jitter_s=a.pose_jitter,
+        pose_noise_m=a.pose_noise_m, pose_noise_rad=a.pose_noise_rad, pose_dropout=a.pose_dropout,
+        control_hz=a.control_hz, controller=a.controller, disturbance=a.disturbance, load_kg=a.load_kg,
+        duration=a.duration, settle_s=a.settle, seeds=seeds,
+    )  # fmt: skip
+    check_setup(setup)
+    out = Path(a.out)
+    if out.exists() and not a.force:
+        raise ConfigError(f"--out {out}: exists (use --force to replace it)")
+    if not out.parent.is_dir():
+        raise ConfigError(f"--out {out}: folder {str(out.parent)!r} does not exist")
+    header = [
+        "wmr tune: gains and estimator settings fitted to this camera (wmr experiment --config FILE)",
+        f"camera {a.camera_hz:g} Hz, latency {a.pose_latency:g} s, jitter {a.pose_jitter:g} s, "
+        f"noise {a.pose_noise_m:g} m / {a.pose_noise_rad:g} rad, dropout {a.pose_dropout:g}",
+        f"judged on circle, eight and the rounded square under {a.disturbance}, {a.load_kg:g} kg, "
+        f"{a.duration:g} s runs, control at {a.control_hz:g} Hz",
+    ]
+
+    def on_best(best: Any, ref: Any) -> None:  # keep the best so far: Ctrl-C loses nothing found
+        _write_atomic_text(
+            out, settings_toml(best, setup, [*header, f"cost {best.cost:.4g} (defaults {ref.cost:.4g})"])
+        )
+
+    log = (lambda _m: None) if a.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
+    _sigterm_as_interrupt()
+    try:
+        best, ref, _ = tune(
+            setup, samples=a.samples, rounds=a.rounds, per_round=a.per_round, seed=a.seed, jobs=a.jobs,
+            log=log, on_best=on_best,
+        )  # fmt: skip
+    except KeyboardInterrupt:
+        print(f"\nwmr tune: interrupted; the best setting so far is in {out}" if out.exists() else "", file=sys.stderr)
+        return 130
+    print(f"{'course':8s} {'':9s} {'steady RMS':>11s} {'max step':>9s} {'start step':>10s} {'saturated':>9s}")
+    for course in best.figures:
+        for label, tr in (("defaults", ref), ("tuned", best)):
+            f = tr.figures[course]
+            print(
+                f"{course:8s} {label:9s} {f['steady_rms_mm']:8.2f} mm {f['max_step']:9.3f} "
+                f"{f['max_step_all']:10.3f} {100 * f['steady_saturation']:8.1f}%"
+            )
+    print(f"cost {best.cost:.4g} against the defaults' {ref.cost:.4g}; wrote {out}")
+    return 0
 
 
 def _sigterm_as_interrupt() -> None:
@@ -363,7 +460,7 @@ def build_parser() -> argparse.ArgumentParser:
     live.add_argument(
         "--replace", action="store_true", help="take over a run that is already going (refused otherwise)"
     )
-    p.set_defaults(func=cmd_experiment)
+    p.set_defaults(func=cmd_experiment, flag_defaults={d: p.get_default(d) for d in FLAG_FIELDS.values()})
 
     c = sub.add_parser("campaign", help="run a matrix of experiments from a TOML file")
     csub = c.add_subparsers(dest="campaign_command", metavar="ACTION", required=True)
@@ -386,6 +483,41 @@ def build_parser() -> argparse.ArgumentParser:
         "--connect", default=os.environ.get("WMR_CONNECT", "tcp/127.0.0.1:7447"), help="zenoh router endpoint"
     )
     cr.set_defaults(func=cmd_campaign_run)
+
+    tu = sub.add_parser(
+        "tune",
+        help="fit the controller's gains and the estimator to a camera (simulated runs)",
+        description=(
+            "Search lambda, L, delta and the estimator's noise settings together on simulated runs through "
+            "the camera you describe (circle, eight and the rounded square), and write the best as a TOML of "
+            "experiment settings. Feed it the latency and noise `wmr vision` measured on your camera."
+        ),
+        epilog="example:\n  wmr tune --camera-hz 30 --pose-latency 0.066 --pose-noise-m 0.0005 "
+        "--pose-noise-rad 0.0035 --out tuned.toml\n  wmr experiment --config tuned.toml --out runs/tuned",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    tu.add_argument("--camera-hz", type=float, default=30.0, help="camera frame rate, Hz (default 30)")
+    tu.add_argument("--pose-latency", type=float, default=0.066, help="capture-to-arrival latency, s (default 0.066)")
+    tu.add_argument("--pose-jitter", type=float, default=0.0, help="std of the extra delay, s (default 0)")
+    tu.add_argument("--pose-noise-m", type=float, default=0.0005, help="position noise std, m (default 0.0005)")
+    tu.add_argument("--pose-noise-rad", type=float, default=0.0035, help="heading noise std, rad (default 0.0035)")
+    tu.add_argument("--pose-dropout", type=float, default=0.0, help="fraction of frames lost (default 0)")
+    tu.add_argument("--control-hz", type=float, default=100.0, help="control rate, Hz (default 100, the encoders')")
+    tu.add_argument("--controller", default="dob", help="controller to tune (default dob)")
+    tu.add_argument("--disturbance", default="realistic", help="disturbance profile (default realistic)")
+    tu.add_argument("--load-kg", type=float, default=5.0, help="payload, kg (default 5)")
+    tu.add_argument("--duration", type=float, default=60.0, help="length of each search run, s (default 60)")
+    tu.add_argument("--settle", type=float, default=30.0, help="steady state from, s (default 30)")
+    tu.add_argument("--seeds", type=int, default=1, help="noise seeds per course (default 1)")
+    tu.add_argument("--samples", type=int, default=24, help="random settings tried first (default 24)")
+    tu.add_argument("--rounds", type=int, default=3, help="rounds of local search around the best (default 3)")
+    tu.add_argument("--per-round", type=int, default=8, help="settings per round (default 8)")
+    tu.add_argument("--seed", type=int, default=0, help="seed of the search (default 0)")
+    tu.add_argument("--jobs", type=int, default=None, help="worker processes (default: every core)")
+    tu.add_argument("--out", required=True, help="TOML file to write")
+    tu.add_argument("--force", action="store_true", help="replace --out if it exists")
+    tu.add_argument("--quiet", "-q", action="store_true", help="no progress lines")
+    tu.set_defaults(func=cmd_tune)
 
     ls = sub.add_parser("list", help="list controllers, trajectories and disturbance profiles")
     ls.set_defaults(func=cmd_list)

@@ -45,6 +45,13 @@ def write_timeseries(path: Path, run: RunResult) -> None:
     np.savetxt(path, run.data, delimiter=",", header=",".join(COLUMNS), comments="", fmt="%.9g")
 
 
+def _write_atomic_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary sibling, so the file is whole or absent."""
+    tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
 def check_out_dir(out: Path, force: bool) -> None:
     """Raise ConfigError if ``out`` holds anything and ``force`` is not set."""
     if out.exists() and not out.is_dir():

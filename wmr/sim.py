@@ -7,6 +7,7 @@ live simulator service steps the same :func:`wmr.model.advance` in real time.
 
 from __future__ import annotations
 
+import heapq
 import math
 import time
 from collections.abc import Callable
@@ -18,7 +19,9 @@ import numpy as np
 from wmr.controllers import Controller, make_controller
 from wmr.disturbances import DisturbanceProfile, load_profile
 from wmr.errors import ConfigError, require_non_negative, require_number, require_positive
+from wmr.estimator import ESTIMATORS, make_estimator
 from wmr.model import (
+    PlantState,
     advance,
     body_velocity,
     h_matrix,
@@ -29,8 +32,9 @@ from wmr.model import (
     tracking_error,
 )
 from wmr.params import InnerLoopParams, MotorParams, Payload, PlantParams, RobotParams, to_dict
+from wmr.sensing import FEEDBACK_HZ, CameraModel, camera_frames, encoder_speeds
 from wmr.trajectories import Trajectory, make_trajectory
-from wmr.types import Pose
+from wmr.types import Pose, WheelCommand
 
 #: Columns of :attr:`RunResult.columns`, in order: one row per control step, SI units.
 COLUMNS = (
@@ -49,6 +53,11 @@ COLUMNS = (
     "saturated",  # 1 if the command was clamped or a motor was at its voltage limit
     "payload_kg",  # payload carried
     "xd_ddot", "yd_ddot",  # reference acceleration (the yaw feed-forward inside the delta band uses it)
+    "pose_age",  # s, control time minus the capture time of the newest camera pose used
+    "omega_r_meas", "omega_l_meas",  # mean measured wheel speeds the observer was given, rad/s (NaN: none)
+    "slip_v", "slip_w", "slip_lat",  # estimated slip: speed (m/s), yaw (rad/s), lateral (m/s); 0 without estimator
+    "slip_v_true", "slip_w_true", "slip_lat_true",  # the true slip, same units
+    "pose_rejected", "estimator_reinits",  # camera poses the estimator's gate refused so far; re-initialisations
 )  # fmt: skip
 
 
@@ -75,7 +84,21 @@ class ExperimentConfig:
     settle_s: float = 60.0  #: steady-state metrics use t >= settle_s
     pose_noise_m: float = 0.0  #: std of position noise added to the measured pose, m
     pose_noise_rad: float = 0.0  #: std of heading noise, rad
-    pose_latency_s: float = 0.0  #: capture-to-command latency (rounded to physics steps), s
+    pose_latency_s: float = 0.0  #: camera capture to arrival (rounded to physics steps), s
+    camera_hz: float | None = None  #: camera frame rate, Hz; None: control_hz
+    pose_jitter_s: float = 0.0  #: std of a random extra camera delay, s
+    pose_dropout: float = 0.0  #: fraction of camera frames lost
+    feedback_hz: float = FEEDBACK_HZ  #: rate of the encoders' wheel-speed reports, Hz
+    #: "ekf" (slip-aware, delay-compensating), "none" (the newest frame as it came) or "auto":
+    #: none for a perfect camera at the control rate (the paper's simulation), ekf otherwise
+    estimator: str = "auto"
+    estimator_params: dict[str, Any] = field(default_factory=dict)
+    #: feed the observer the measured wheel speeds (False: the commands; None: measured unless
+    #: the camera is perfect and there is no estimator)
+    observer_wheels: bool | None = None
+    #: the first commands ramp up from rest over this time, s (0: none), as the live controller's;
+    #: None: 0.5 s, or none for a perfect camera (the paper's simulation starts at full command)
+    ramp_s: float | None = None
     #: Start pose relative to D at t = 0, in D's frame (D's heading is that of its velocity):
     #: (m ahead of D, m to D's left, rad added to D's heading). Default: 0.1 m behind and right.
     initial_offset: tuple[float, float, float] = (-0.1, -0.1, 0.0)
@@ -89,12 +112,25 @@ class ExperimentConfig:
 
         for name in ("duration", "control_hz", "physics_hz"):
             put(name, require_positive(name, require_number(name, getattr(self, name))))
-        for name in ("load_kg", "settle_s", "pose_noise_m", "pose_noise_rad", "pose_latency_s"):
+        if self.camera_hz is None:
+            put("camera_hz", self.control_hz)
+        put("camera_hz", require_positive("camera_hz", require_number("camera_hz", self.camera_hz)))
+        put("feedback_hz", require_positive("feedback_hz", require_number("feedback_hz", self.feedback_hz)))
+        for name in ("load_kg", "settle_s", "pose_noise_m", "pose_noise_rad", "pose_latency_s", "pose_jitter_s"):
             put(name, require_non_negative(name, require_number(name, getattr(self, name))))
+        if self.ramp_s is not None:
+            put("ramp_s", require_non_negative("ramp_s", require_number("ramp_s", self.ramp_s)))
+        put("pose_dropout", require_number("pose_dropout", self.pose_dropout))
+        if not 0.0 <= self.pose_dropout < 1.0:
+            raise ConfigError(f"pose_dropout must be a fraction in [0, 1), got {self.pose_dropout!r}")
+        if self.estimator not in (*ESTIMATORS, "auto"):
+            raise ConfigError(f"unknown estimator {self.estimator!r}; choose one of {', '.join((*ESTIMATORS, 'auto'))}")
+        if self.observer_wheels is not None and not isinstance(self.observer_wheels, bool):
+            raise ConfigError(f"observer_wheels must be true or false, got {self.observer_wheels!r}")
         for name in ("trajectory", "controller", "disturbance"):
             if not isinstance(getattr(self, name), str) or not getattr(self, name):
                 raise ConfigError(f"{name} must be a name, got {getattr(self, name)!r}")
-        for name in ("trajectory_params", "controller_params"):
+        for name in ("trajectory_params", "controller_params", "estimator_params"):
             if not isinstance(getattr(self, name), dict):
                 raise ConfigError(f"{name} must be a table of name = value, got {getattr(self, name)!r}")
         if not MIN_CONTROL_HZ <= self.control_hz <= MAX_RATE_HZ:
@@ -108,8 +144,9 @@ class ExperimentConfig:
                 f"duration {self.duration:g} s is too long at these rates (more than {MAX_PHYSICS_STEPS:.0e} "
                 f"integration steps or {MAX_ROWS:.0e} control steps); split it into shorter runs"
             )
-        if self.control_hz > self.physics_hz:
-            raise ConfigError(f"control_hz ({self.control_hz}) cannot exceed physics_hz ({self.physics_hz})")
+        for name in ("control_hz", "camera_hz", "feedback_hz"):
+            if getattr(self, name) > self.physics_hz:
+                raise ConfigError(f"{name} ({getattr(self, name)}) cannot exceed physics_hz ({self.physics_hz})")
         if self.pose_latency_s >= self.duration:
             raise ConfigError(
                 f"pose_latency_s ({self.pose_latency_s:g} s) must be shorter than the run ({self.duration:g} s)"
@@ -121,6 +158,41 @@ class ExperimentConfig:
             raise ConfigError(f"initial_offset must be [along, left, heading] (m, m, rad), got {offset!r}")
         put("initial_offset", tuple(require_number(f"initial_offset[{i}]", v) for i, v in enumerate(offset)))
 
+    @property
+    def perfect_camera(self) -> bool:
+        """No latency, jitter, noise or lost frames, and a frame at every control step."""
+        return (
+            not (
+                self.pose_latency_s
+                or self.pose_jitter_s
+                or self.pose_noise_m
+                or self.pose_noise_rad
+                or self.pose_dropout
+            )
+            and (self.camera_hz or self.control_hz) >= self.control_hz
+        )
+
+    @property
+    def estimator_used(self) -> str:
+        """The estimator this run uses ("auto" resolved)."""
+        if self.estimator != "auto":
+            return self.estimator
+        return "none" if self.perfect_camera and not self.estimator_params else "ekf"
+
+    @property
+    def ramp_used(self) -> float:
+        """The start ramp this run uses, s (None resolved)."""
+        if self.ramp_s is not None:
+            return self.ramp_s
+        return 0.0 if self.perfect_camera and self.estimator_used == "none" else 0.5
+
+    @property
+    def observer_wheels_used(self) -> bool:
+        """Whether the observer is given the measured wheel speeds (None resolved)."""
+        if self.observer_wheels is not None:
+            return self.observer_wheels
+        return not (self.perfect_camera and self.estimator_used == "none")
+
 
 @dataclass
 class Resolved:
@@ -131,6 +203,7 @@ class Resolved:
     profile: DisturbanceProfile
     plant: PlantParams
     controller: Controller
+    camera: CameraModel
 
     def to_dict(self) -> dict[str, Any]:
         """The fully resolved configuration, JSON-ready (``config.json``)."""
@@ -149,6 +222,13 @@ class Resolved:
             "pose_noise_m": c.pose_noise_m,
             "pose_noise_rad": c.pose_noise_rad,
             "pose_latency_s": c.pose_latency_s,
+            "camera_hz": c.camera_hz,
+            "pose_jitter_s": c.pose_jitter_s,
+            "pose_dropout": c.pose_dropout,
+            "feedback_hz": c.feedback_hz,
+            "estimator": make_estimator(c.estimator_used, c.estimator_params, c.robot.r, c.robot.b).params(),
+            "observer_wheels": c.observer_wheels_used,
+            "ramp_s": c.ramp_used,
             "initial_offset": list(c.initial_offset),
             "initial_pose": list(initial_pose(self.trajectory, c.initial_offset)),
             "robot": to_dict(c.robot),
@@ -175,7 +255,12 @@ def resolve(cfg: ExperimentConfig) -> Resolved:
         physics_hz=cfg.physics_hz,
     )
     ctrl = make_controller(cfg.controller, cfg.robot, cfg.controller_params)
-    return Resolved(cfg, traj, profile, plant, ctrl)
+    make_estimator(cfg.estimator_used, cfg.estimator_params, cfg.robot.r, cfg.robot.b)  # names a bad setting now
+    camera = CameraModel(
+        float(cfg.camera_hz or cfg.control_hz), cfg.pose_latency_s, cfg.pose_jitter_s,
+        cfg.pose_noise_m, cfg.pose_noise_rad, cfg.pose_dropout,
+    )  # fmt: skip
+    return Resolved(cfg, traj, profile, plant, ctrl, camera)
 
 
 def initial_pose(traj: Trajectory, offset: tuple[float, float, float]) -> Pose:
@@ -202,11 +287,18 @@ class RunResult:
 
 
 def simulate(cfg: ExperimentConfig | Resolved, progress: Callable[[float], None] | None = None) -> RunResult:
-    """Run one closed-loop experiment. ``progress`` is called with the fraction done (0..1)."""
+    """Run one closed-loop experiment. ``progress`` is called with the fraction done (0..1).
+
+    The plant runs on the physics grid; the camera captures at ``camera_hz`` and each frame
+    arrives ``pose_latency_s`` (plus jitter) later unless lost; the encoders report mean wheel
+    speeds at ``feedback_hz``; the controller runs at ``control_hz`` on what has arrived by
+    then, through the estimator (``none``: the newest frame at its capture time).
+    """
     rs = cfg if isinstance(cfg, Resolved) else resolve(cfg)
     c = rs.cfg
     traj, profile, ctrl = rs.trajectory, rs.profile, rs.controller
     ctrl.reset()
+    est = make_estimator(c.estimator_used, c.estimator_params, c.robot.r, c.robot.b)
     dt = 1.0 / c.physics_hz
     consts_by_add: dict[float, Any] = {}
     grid = profile.grid(0.0, dt, round(c.duration * c.physics_hz) + 1)
@@ -220,42 +312,83 @@ def simulate(cfg: ExperimentConfig | Resolved, progress: Callable[[float], None]
     n_ctrl = math.floor(c.duration * c.control_hz + 1e-9)
     total_steps = round(c.duration * c.physics_hz)
     rng = np.random.default_rng(c.seed)
-    noise = rng.standard_normal((n_ctrl, 3)) * np.array([c.pose_noise_m, c.pose_noise_m, c.pose_noise_rad])
-    latency_steps = round(c.pose_latency_s * c.physics_hz)
-    # With latency, step k sees the plant as it was at physics step i0(k) - latency_steps:
-    # those states are captured while the plant advances (snapshots by physics step).
-    starts = [round(k * c.physics_hz / c.control_hz) for k in range(n_ctrl)]
-    captures = sorted({i - latency_steps for i in starts if i - latency_steps > 0}) if latency_steps else []
-    snapshots: dict[int, Any] = {}
-    next_capture = 0  # index into captures
+    frames = camera_frames(rs.camera, c.duration, c.physics_hz, rng)
+    n_fb = math.floor(c.duration * c.feedback_hz + 1e-9)
+    fb_steps = [round(m * c.physics_hz / c.feedback_hz) for m in range(1, n_fb + 1)]
+    # Physics steps at which a sensor samples the plant: (step, 0 = camera frame j / 1 = encoders).
+    events = sorted([(int(s), 0, j) for j, s in enumerate(frames.capture_step)] + [(s, 1, 0) for s in fb_steps])
+    ev = 0
+    in_flight: list[tuple[float, float, float, Pose]] = []  # heap of (arrival, capture, -, pose)
+    wheel_news: list[tuple[float, float, float]] = []  # (t, w_r, w_l) not yet given to the estimator
+    phi_prev, t_phi_prev = (0.0, 0.0), 0.0
 
     state = initial_state(initial_pose(traj, c.initial_offset))
-    start_state = state
+    start_pose = Pose(state.x, state.y, state.theta)
     consts = consts_at(0.0)
     r, b, umax = consts.r, consts.b, consts.u_max
+    use_ekf = c.estimator_used != "none"
+    observer_wheels, ramp_s = c.observer_wheels_used, c.ramp_used
     rows: list[tuple[float, ...]] = []
     finite = True
     report_every = max(1, n_ctrl // 100)
+    t_prev_used = math.nan
+    wheels_used = (math.nan, math.nan)
+    cmd = WheelCommand(0.0, 0.0)
+    t_first = math.nan  # control time of the first command
     t_wall = time.perf_counter()
+
+    def sample(s: PlantState, step: int, kind: int, j: int) -> None:
+        nonlocal phi_prev, t_phi_prev
+        if kind == 0:
+            if not frames.lost[j]:
+                nx, ny, nth = frames.noise[j]
+                seen = Pose(s.x + nx, s.y + ny, s.theta + nth)
+                heapq.heappush(in_flight, (float(frames.arrival_s[j]), step * dt, j, seen))
+        else:
+            t_fb = step * dt
+            wheel_news.append((t_fb, *encoder_speeds(phi_prev, (s.phi_r, s.phi_l), t_fb - t_phi_prev)))
+            phi_prev, t_phi_prev = (s.phi_r, s.phi_l), t_fb
+
     for k in range(n_ctrl):
         i0 = round(k * c.physics_hz / c.control_hz)
         i1 = min(round((k + 1) * c.physics_hz / c.control_hz), total_steps)
         t = i0 * dt
         consts = consts_at(t)
-        if latency_steps:
-            i_seen = i0 - latency_steps
-            seen = snapshots.pop(i_seen) if i_seen > 0 else start_state
-            t_seen = max(0, i_seen) * dt
-        else:
-            seen, t_seen = state, t
-        nx, ny, nth = noise[k]
-        measured = Pose(seen.x + nx, seen.y + ny, seen.theta + nth)
-        ref_seen = traj.sample(t_seen)
-        cmd = ctrl.step(t_seen, measured, ref_seen)
+        while ev < len(events) and events[ev][0] <= i0:
+            sample(state, *events[ev])
+            ev += 1
+        # Deliver what has arrived by t, in time order: encoder samples and camera frames.
+        fi = 0
+        while in_flight and in_flight[0][0] <= t + 0.5 * dt:
+            arr, t_cap, _, seen = heapq.heappop(in_flight)
+            while fi < len(wheel_news) and wheel_news[fi][0] <= arr:
+                est.wheels(*wheel_news[fi])
+                fi += 1
+            est.camera(t_cap, seen, arr)
+        for news in wheel_news[fi:]:
+            est.wheels(*news)
+        wheel_news.clear()
+        # The pose the controller gets, and the time it belongs to.
+        t_used, measured = (t, est.pose_at(t)) if use_ekf else (est.newest or (math.nan, None))
+        if measured is not None:
+            wheels = est.wheel_mean(t_prev_used, t_used) if math.isfinite(t_prev_used) and observer_wheels else None
+            wheels_used = wheels or (math.nan, math.nan)
+            ref_used = traj.sample(t_used)
+            if not math.isfinite(t_first):
+                t_first = t
+            ramp = (t - t_first) / ramp_s if ramp_s > 0.0 else 1.0
+            if ramp < 1.0 and not wheels:
+                ctrl.reset()  # an observer told the law's command, not the ramped one, would wind up
+            cmd = ctrl.step(t_used, measured, ref_used, WheelCommand(*wheels) if wheels else None)
+            if ramp < 1.0:  # bumpless start from rest, as the live controller does
+                cmd = WheelCommand(ramp * cmd.right, ramp * cmd.left)
+            t_prev_used = t_used
+        else:  # nothing seen yet: the robot waits at rest where it was put
+            t_used, measured, ref_used = 0.0, start_pose, traj.sample(0.0)
         st = ctrl.status
         # Ground truth at the true pose and time.
         true_pose = Pose(state.x, state.y, state.theta)
-        ref = traj.sample(t) if latency_steps else ref_seen
+        ref = traj.sample(t)
         te1, te2, tw1, tw2 = tracking_error(true_pose, ref)
         slip = slip_at(profile, t, state.w_r, state.w_l, r)
         d1, d2 = slip_disturbance(te1, te2, slip.gd_r, slip.gd_l, slip.eta_dot, b)
@@ -268,27 +401,34 @@ def simulate(cfg: ExperimentConfig | Resolved, progress: Callable[[float], None]
         dl1 = ed1 - tw1 - (h11 * cmd.right + h12 * cmd.left)
         dl2 = ed2 - tw2 - (h21 * cmd.right + h22 * cmd.left)
         sat = st.saturated or abs(state.u_r) >= umax or abs(state.u_l) >= umax
+        es = est.status
+        newest = est.newest[0] if not use_ekf and est.newest else est.last_capture
         rows.append(
             (
-                t_seen, measured.x, measured.y, measured.theta,
-                ref_seen.x, ref_seen.y, ref_seen.vx, ref_seen.vy,
+                t_used, measured.x, measured.y, measured.theta,
+                ref_used.x, ref_used.y, ref_used.vx, ref_used.vy,
                 st.e1, st.e2, st.e1_used,
                 cmd.right, cmd.left, state.w_r, state.w_l,
                 st.dhat1, st.dhat2, d1, d2, dl1, dl2,
                 state.x, state.y, state.theta,
                 math.hypot(te1, te2), state.u_r, state.u_l, float(sat),
                 c.load_kg + profile.payload_add_at(t),
-                ref_seen.ax, ref_seen.ay,
+                ref_used.ax, ref_used.ay,
+                t - newest if math.isfinite(newest) else math.nan,
+                wheels_used[0], wheels_used[1],
+                es.slip_v, es.slip_w, es.slip_lat,
+                (slip.gd_r + slip.gd_l) / 2.0, (slip.gd_r - slip.gd_l) / (2.0 * b), slip.eta_dot,
+                float(es.rejected), float(es.reinits),
             )
         )  # fmt: skip
         cur = i0
-        while next_capture < len(captures) and captures[next_capture] < i1:
-            j = captures[next_capture]
+        while ev < len(events) and events[ev][0] < i1:
+            j = events[ev][0]
             if j > cur:
                 state = advance(state, cmd.right, cmd.left, cur * dt, j - cur, consts, profile, grid, cur)
                 cur = j
-            snapshots[j] = state
-            next_capture += 1
+            sample(state, *events[ev])
+            ev += 1
         if i1 > cur:
             state = advance(state, cmd.right, cmd.left, cur * dt, i1 - cur, consts, profile, grid, cur)
         if not (math.isfinite(state.x) and math.isfinite(state.y) and math.isfinite(state.w_r)):

@@ -28,8 +28,14 @@ class ControlLaw(Protocol):
     def initial_state(self) -> Any:
         """State before the first step."""
 
-    def update(self, state: Any, t: float, pose: Pose, ref: RefSample) -> tuple[Any, WheelCommand, ControllerStatus]:
-        """One control step at time ``t`` (s) with the measured pose and the reference at ``t``."""
+    def update(
+        self, state: Any, t: float, pose: Pose, ref: RefSample, wheels: WheelCommand | None = None
+    ) -> tuple[Any, WheelCommand, ControllerStatus]:
+        """One control step at time ``t`` (s) with the measured pose and the reference at ``t``.
+
+        ``wheels``: the mean wheel speeds measured over the interval since the previous step
+        (rad/s), when known; laws with an observer use them instead of the last command.
+        """
 
     def params(self) -> dict[str, Any]:
         """Fully resolved parameters, JSON-ready, including ``name``."""
@@ -49,9 +55,12 @@ class Controller:
         self._state = self.law.initial_state()
         self.status = ControllerStatus(0.0, 0.0, 0.0, 0.0, 0.0, False, "init")
 
-    def step(self, t: float, pose: Pose, ref: RefSample) -> WheelCommand:
-        """Wheel-speed set-points (rad/s) for the pose measured at ``t`` and the reference at ``t``."""
-        self._state, cmd, self.status = self.law.update(self._state, t, pose, ref)
+    def step(self, t: float, pose: Pose, ref: RefSample, wheels: WheelCommand | None = None) -> WheelCommand:
+        """Wheel-speed set-points (rad/s) for the pose measured at ``t`` and the reference at ``t``.
+
+        ``wheels``: mean measured wheel speeds since the previous step, if known (see ControlLaw).
+        """
+        self._state, cmd, self.status = self.law.update(self._state, t, pose, ref, wheels)
         return cmd
 
     def params(self) -> dict[str, Any]:

@@ -35,8 +35,11 @@ Observer, discretised for a sample time dt that may vary from step to step (``ob
   rectangle rule. Unstable once L dt > 2 (L = 100 at 30 Hz gives 3.3); kept to show that.
 - ``"off"``: d_hat = 0 (the ``nodob`` controller).
 
-d_hat(0) = 0, which is eq (14) initialised with z(0) = -L e(0). The observer is fed the command
-after clamping to the wheel-speed limit, i.e. what was actually sent to the wheels.
+d_hat(0) = 0, which is eq (14) initialised with z(0) = -L e(0). The observer is fed the wheel
+speeds measured over the interval when the caller has them (``wheels``: the encoders' mean
+speed between the two poses), otherwise the command after clamping to the wheel-speed limit,
+i.e. what was sent to the wheels. Measured speeds keep the inner loop's lag, a load on the
+wheels and the camera's latency from being read as disturbance.
 """
 
 from __future__ import annotations
@@ -134,9 +137,11 @@ class DobLaw:
         return self.p.delta_mode == "reference"
 
     def update(
-        self, st: DobState, t: float, pose: Pose, ref: RefSample
+        self, st: DobState, t: float, pose: Pose, ref: RefSample, wheels: WheelCommand | None = None
     ) -> tuple[DobState, WheelCommand, ControllerStatus]:
         p = self.p
+        if wheels is not None and not (math.isfinite(wheels[0]) and math.isfinite(wheels[1])):
+            wheels = None
         if not inputs_finite(t, pose, ref):
             # The wheels now get (0, 0), not st.v_r/v_l: the observer cannot account for the
             # switch, so the next valid sample restarts its interval (t = NaN), keeping d_hat.
@@ -159,17 +164,26 @@ class DobLaw:
             status = ControllerStatus(e1, e2, e1u, dhat1, dhat2, False, "hold")
             return st, WheelCommand(st.v_r, st.v_l), status
         elif p.observer != "off":
-            # h(e_k) applied to the command that was held over the interval.
-            hv1_now = o11 * st.v_r + o12 * st.v_l
-            hv2_now = o21 * st.v_r + o22 * st.v_l
+            if wheels is None:
+                # h(e_k) applied to the command that was held over the interval.
+                hv1_now = o11 * st.v_r + o12 * st.v_l
+                hv2_now = o21 * st.v_r + o22 * st.v_l
+                hv1_prev, hv2_prev = st.hv1, st.hv2
+            else:
+                # The wheels as measured over the interval: inner-loop lag, load and latency
+                # then stay out of d_hat, which sees only what the wheels did not explain.
+                wr, wl = wheels
+                hv1_now, hv2_now = o11 * wr + o12 * wl, o21 * wr + o22 * wl
+                q11, q12, q21, q22 = h_matrix(st.e1, st.e2, p.r, p.b)
+                hv1_prev, hv2_prev = q11 * wr + q12 * wl, q21 * wr + q22 * wl
             de1, de2 = (e1 - st.e1) / dt, (e2 - st.e2) / dt
             if p.observer == "exact":
-                m1 = de1 - 0.5 * (st.w1 + w1) - 0.5 * (st.hv1 + hv1_now)
-                m2 = de2 - 0.5 * (st.w2 + w2) - 0.5 * (st.hv2 + hv2_now)
+                m1 = de1 - 0.5 * (st.w1 + w1) - 0.5 * (hv1_prev + hv1_now)
+                m2 = de2 - 0.5 * (st.w2 + w2) - 0.5 * (hv2_prev + hv2_now)
                 a1, a2 = math.exp(-p.L1 * dt), math.exp(-p.L2 * dt)
             else:
-                m1 = de1 - st.w1 - st.hv1
-                m2 = de2 - st.w2 - st.hv2
+                m1 = de1 - st.w1 - hv1_prev
+                m2 = de2 - st.w2 - hv2_prev
                 a1, a2 = 1.0 - p.L1 * dt, 1.0 - p.L2 * dt
             dhat1 = a1 * dhat1 + (1.0 - a1) * m1
             dhat2 = a2 * dhat2 + (1.0 - a2) * m2

@@ -59,7 +59,9 @@ class KanayamaLaw:
     def initial_state(self) -> float:
         return math.nan  # last reference heading, kept for stops where the heading is undefined
 
-    def update(self, st: float, t: float, pose: Pose, ref: RefSample) -> tuple[float, WheelCommand, ControllerStatus]:
+    def update(
+        self, st: float, t: float, pose: Pose, ref: RefSample, wheels: WheelCommand | None = None
+    ) -> tuple[float, WheelCommand, ControllerStatus]:
         p = self.p
         if not inputs_finite(t, pose, ref):
             return st, WheelCommand(0.0, 0.0), _invalid()
@@ -108,7 +110,9 @@ class PurePursuitLaw:
     def initial_state(self) -> None:
         return None
 
-    def update(self, st: None, t: float, pose: Pose, ref: RefSample) -> tuple[None, WheelCommand, ControllerStatus]:
+    def update(
+        self, st: None, t: float, pose: Pose, ref: RefSample, wheels: WheelCommand | None = None
+    ) -> tuple[None, WheelCommand, ControllerStatus]:
         p = self.p
         if not inputs_finite(t, pose, ref):
             return st, WheelCommand(0.0, 0.0), _invalid()

@@ -1,0 +1,92 @@
+"""What the robot's sensors deliver in simulation: camera frames late and noisy, encoder speeds.
+
+Pure functions of their settings and a random generator: :func:`camera_frames` plans every
+frame of a run (capture time, arrival time, noise, lost or not) before the run starts, so the
+same seed gives the same camera whatever the controller does; :func:`encoder_speeds` turns
+wheel angles into the mean speeds the wheel microcontroller reports at its feedback rate.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from wmr.errors import ConfigError, require_non_negative, require_positive
+
+FEEDBACK_HZ = 100.0  #: the wheel microcontroller's feedback rate (wmr.protocol), Hz
+TICKS_PER_REV = 76600  #: encoder counts per wheel revolution (wmr.protocol's default)
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """An overhead camera as the controller sees it (all times in s)."""
+
+    hz: float = 30.0  #: frame rate
+    latency_s: float = 0.0  #: capture to arrival
+    jitter_s: float = 0.0  #: std of a random extra delay (normal, the total clipped at >= 0)
+    noise_m: float = 0.0  #: std of the position noise, m
+    noise_rad: float = 0.0  #: std of the heading noise, rad
+    dropout: float = 0.0  #: fraction of frames lost, 0..1
+
+    def __post_init__(self) -> None:
+        require_positive("camera_hz", self.hz)
+        for name, value in (
+            ("pose_latency_s", self.latency_s),
+            ("pose_jitter_s", self.jitter_s),
+            ("pose_noise_m", self.noise_m),
+            ("pose_noise_rad", self.noise_rad),
+        ):
+            require_non_negative(name, value)
+        if not 0.0 <= self.dropout < 1.0:
+            raise ConfigError(f"pose_dropout must be a fraction in [0, 1), got {self.dropout!r}")
+
+    @property
+    def perfect(self) -> bool:
+        return not (self.latency_s or self.jitter_s or self.noise_m or self.noise_rad or self.dropout)
+
+
+class Frames:
+    """Every frame of a run, in capture order (arrays of equal length)."""
+
+    def __init__(self, capture_step: np.ndarray, arrival_s: np.ndarray, noise: np.ndarray, lost: np.ndarray) -> None:
+        self.capture_step = capture_step  #: physics step of the capture
+        self.arrival_s = arrival_s  #: arrival time, s
+        self.noise = noise  #: (n, 3): x, y (m), theta (rad) added to the true pose
+        self.lost = lost  #: True for a frame that never arrives
+
+    def __len__(self) -> int:
+        return len(self.capture_step)
+
+
+def camera_frames(cam: CameraModel, duration_s: float, physics_hz: float, rng: np.random.Generator) -> Frames:
+    """The frames captured in [0, duration_s), on the physics grid.
+
+    Draws the noise first (n x 3 normals), then the jitter, then the losses, so a run without
+    jitter and dropout sees exactly the noise of a run made before they existed.
+    """
+    n = math.floor(duration_s * cam.hz + 1e-9)
+    steps = np.array([round(k * physics_hz / cam.hz) for k in range(n)], dtype=np.int64)
+    noise = rng.standard_normal((n, 3)) * np.array([cam.noise_m, cam.noise_m, cam.noise_rad])
+    delay = np.full(n, cam.latency_s)
+    if cam.jitter_s:
+        delay = np.maximum(0.0, delay + cam.jitter_s * rng.standard_normal(n))
+    lost = rng.random(n) < cam.dropout if cam.dropout else np.zeros(n, dtype=bool)
+    # Arrival on the physics grid too, so a frame and a control step at the same instant agree.
+    arrival = np.round((steps / physics_hz + delay) * physics_hz) / physics_hz
+    return Frames(steps, arrival, noise, lost)
+
+
+def encoder_angle(phi: float, ticks_per_rev: int = TICKS_PER_REV) -> float:
+    """The wheel angle ``phi`` (rad) as a quadrature encoder counts it (whole ticks)."""
+    tick = 2.0 * math.pi / ticks_per_rev
+    return math.floor(phi / tick) * tick
+
+
+def encoder_speeds(phi_prev: tuple[float, float], phi_now: tuple[float, float], dt: float) -> tuple[float, float]:
+    """Mean wheel speeds (rad/s) over ``dt`` s from two encoder readings (right, left), as the MCU reports."""
+    return (
+        (encoder_angle(phi_now[0]) - encoder_angle(phi_prev[0])) / dt,
+        (encoder_angle(phi_now[1]) - encoder_angle(phi_prev[1])) / dt,
+    )
