@@ -206,7 +206,13 @@ class SlipEkf:
             if not math.isfinite(self._first_reject):
                 self._first_reject = t_capture
             elif t_capture - self._first_reject >= self.p.reinit_after_s and self.p.reinit_after_s > 0:
+                # The camera has disagreed for a while: believe it, but let the output move over
+                # smooth_s as for any correction, so the command does not jump with it.
+                now = self._hist[-1].t
+                shown = self.pose_at(now)
                 self._initialise(t_capture, z)
+                if shown is not None:
+                    self._shift_output(np.array(shown), self._hist[-1].x, self._hist[-1].t)
                 return "init"
             return "rejected"
         self._first_reject = math.nan

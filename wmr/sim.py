@@ -53,8 +53,8 @@ COLUMNS = (
     "saturated",  # 1 if the command was clamped or a motor was at its voltage limit
     "payload_kg",  # payload carried
     "xd_ddot", "yd_ddot",  # reference acceleration (the yaw feed-forward inside the delta band uses it)
-    "pose_age",  # s, control time minus the capture time of the newest camera pose used
-    "omega_r_meas", "omega_l_meas",  # mean measured wheel speeds the observer was given, rad/s (NaN: none)
+    "pose_age",  # s, control time minus the capture time of the newest camera pose used (since t = 0 before one)
+    "omega_r_meas", "omega_l_meas",  # encoders' mean wheel speeds since the last step, rad/s (0 before any)
     "slip_v", "slip_w", "slip_lat",  # estimated slip: speed (m/s), yaw (rad/s), lateral (m/s); 0 without estimator
     "slip_v_true", "slip_w_true", "slip_lat_true",  # the true slip, same units
     "pose_rejected", "estimator_reinits",  # camera poses the estimator's gate refused so far; re-initialisations
@@ -332,7 +332,6 @@ def simulate(cfg: ExperimentConfig | Resolved, progress: Callable[[float], None]
     finite = True
     report_every = max(1, n_ctrl // 100)
     t_prev_used = math.nan
-    wheels_used = (math.nan, math.nan)
     cmd = WheelCommand(0.0, 0.0)
     t_first = math.nan  # control time of the first command
     t_wall = time.perf_counter()
@@ -372,7 +371,6 @@ def simulate(cfg: ExperimentConfig | Resolved, progress: Callable[[float], None]
         t_used, measured = (t, est.pose_at(t)) if use_ekf else (est.newest or (math.nan, None))
         if measured is not None:
             wheels = est.wheel_mean(t_prev_used, t_used) if math.isfinite(t_prev_used) and observer_wheels else None
-            wheels_used = wheels or (math.nan, math.nan)
             ref_used = traj.sample(t_used)
             if not math.isfinite(t_first):
                 t_first = t
@@ -402,6 +400,7 @@ def simulate(cfg: ExperimentConfig | Resolved, progress: Callable[[float], None]
         dl2 = ed2 - tw2 - (h21 * cmd.right + h22 * cmd.left)
         sat = st.saturated or abs(state.u_r) >= umax or abs(state.u_l) >= umax
         es = est.status
+        measured_wheels = est.wheel_mean(t - 1.0 / c.control_hz, t) or (0.0, 0.0)
         newest = est.newest[0] if not use_ekf and est.newest else est.last_capture
         rows.append(
             (
@@ -414,8 +413,8 @@ def simulate(cfg: ExperimentConfig | Resolved, progress: Callable[[float], None]
                 math.hypot(te1, te2), state.u_r, state.u_l, float(sat),
                 c.load_kg + profile.payload_add_at(t),
                 ref_used.ax, ref_used.ay,
-                t - newest if math.isfinite(newest) else math.nan,
-                wheels_used[0], wheels_used[1],
+                t - (newest if math.isfinite(newest) else 0.0),
+                measured_wheels[0], measured_wheels[1],
                 es.slip_v, es.slip_w, es.slip_lat,
                 (slip.gd_r + slip.gd_l) / 2.0, (slip.gd_r - slip.gd_l) / (2.0 * b), slip.eta_dot,
                 float(es.rejected), float(es.reinits),

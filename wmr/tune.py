@@ -6,7 +6,7 @@ and a 5 kg payload, and searches lambda, L, delta and the estimator's noise sett
 (they are one design: the filter decides how much camera noise reaches the observer). The
 search is a seeded random sample of the space followed by rounds of local perturbation around
 the best. A setting's cost is its mean steady RMS error (mm) plus penalties for what the issue
-of smooth commands forbids: steady command steps over ``step_goal`` (not on the square, whose
+of smooth commands forbids: steady command steps over 0.8 ``step_goal`` (not on the square, whose
 reference alone steps the wheels at its corners), steady saturation, and start steps over
 ``start_step_goal``.
 
@@ -39,7 +39,7 @@ COURSES: tuple[tuple[str, str, dict[str, Any], bool], ...] = (
 
 #: Searched settings: name -> (low, high, log scale). Gains apply to both channels.
 SPACE: dict[str, tuple[float, float, bool]] = {
-    "lambda": (0.5, 4.0, True),
+    "lambda": (0.5, 8.0, True),
     "L": (1.0, 100.0, True),
     "delta": (0.005, 0.05, True),
     "smooth_s": (0.0, 0.3, False),
@@ -132,8 +132,8 @@ def cost(per_course: dict[str, list[dict[str, Any]]], setup: TuneSetup) -> float
             if not m["finite"] or not math.isfinite(m["steady_rms_error_m"]):
                 return math.inf
             c = 1000.0 * m["steady_rms_error_m"]
-            if judge_steps:
-                c += 20.0 * max(0.0, m["max_cmd_step_rad_s"] - setup.step_goal)
+            if judge_steps:  # with a margin: a longer run meets a few more chances to step
+                c += 50.0 * max(0.0, m["max_cmd_step_rad_s"] - 0.8 * setup.step_goal)
             c += 5.0 * max(0.0, m["max_cmd_step_all_rad_s"] - setup.start_step_goal)
             c += 100.0 * m["steady_saturation_fraction"]
             total += c
