@@ -326,3 +326,55 @@ def test_experiment_help_documents_the_flags(wmr: WmrRunner) -> None:
     out = wmr("experiment", "--help").stdout
     for flag in ("--trajectory", "--controller", "--param", "--disturbance", "--duration", "--out", "--force"):
         assert flag in out
+
+
+def test_tune_writes_settings_that_experiment_config_reads(tmp_path: Path) -> None:
+    """`wmr tune` (a tiny search) writes a TOML; `wmr experiment --config` runs with it, and a
+    flag given on the command line wins over the file."""
+    tune = subprocess.run(
+        wmr_command(
+            *("tune", "--samples", "1", "--rounds", "0", "--duration", "6", "--settle", "3", "--jobs", "1"),
+            *("--out", "tuned.toml", "-q"),
+        ),
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert tune.returncode == 0, tune.stderr
+    assert "circle" in tune.stdout and "tuned" in tune.stdout and "defaults" in tune.stdout
+    text = (tmp_path / "tuned.toml").read_text()
+    assert 'estimator = "ekf"' in text and "[controller_params]" in text
+    exp = subprocess.run(
+        wmr_command(
+            *("experiment", "--config", "tuned.toml", "--camera-hz", "30", "--pose-latency", "0.066"),
+            *("--duration", "3", "--settle", "1", "--param", "delta=0.02", "--out", "run", "-q", "--no-report"),
+        ),
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert exp.returncode == 0, exp.stderr
+    cfg = read_json(tmp_path / "run" / "config.json")
+    import tomllib
+
+    tuned = tomllib.loads(text)
+    assert cfg["controller"]["lambda1"] == tuned["controller_params"]["lambda1"]
+    assert cfg["controller"]["delta"] == 0.02  # the flag wins
+    assert cfg["estimator"]["name"] == "ekf"
+    assert cfg["estimator"]["smooth_s"] == tuned["estimator_params"]["smooth_s"]
+    assert cfg["camera_hz"] == 30.0 and cfg["pose_latency_s"] == 0.066
+
+
+def test_a_bad_config_file_is_named(tmp_path: Path) -> None:
+    (tmp_path / "bad.toml").write_text('controler = "dob"\n')
+    proc = subprocess.run(
+        wmr_command("experiment", "--config", "bad.toml", "--out", "x", "-q"),
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 2 and "controler" in proc.stderr
+    assert not (tmp_path / "x").exists()
