@@ -456,6 +456,136 @@ def test_comparison_plot_has_a_panel_per_trajectory_and_the_payload_on_x(noisy: 
     assert "comparison.png" in (noisy / "summary.md").read_text()
 
 
+# --- the camera's robustness map ------------------------------------------------------------
+
+CAMERA = """\
+[defaults]
+duration = 4.0
+settle_s = 2.0
+control_hz = 50
+
+[[matrix]]
+name = "clean"
+controller = ["dob", "nodob"]
+pose_latency_s = [0.0, 0.04]
+
+[[matrix]]
+name = "noisy"
+controller = ["dob", "nodob"]
+pose_latency_s = [0.0, 0.04]
+pose_noise_m = 0.001
+pose_noise_rad = 0.005
+"""
+
+
+@pytest.fixture(scope="module")
+def camera(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    base = tmp_path_factory.mktemp("camera")
+    (base / "cam.toml").write_text(CAMERA)
+    run_campaign(load_campaign(base / "cam.toml"), base / "out", progress=False, log=lambda _: None)
+    return base / "out"
+
+
+def robustness_rows(md: str) -> list[list[str]]:
+    """The table of the "Robustness map" section of a summary.md, header first."""
+    section = md.split("## Robustness map")[1].split("\n## ")[0]
+    return [md_cells(line) for line in section.splitlines() if line.startswith("|")]
+
+
+def test_a_campaign_that_varies_the_camera_draws_a_robustness_map(camera: Path) -> None:
+    from matplotlib import image
+
+    assert (camera / "robustness.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    png = image.imread(camera / "robustness.png")
+    assert png.shape[0] > 400 and png.shape[1] > 500
+    assert png[..., :3].std() > 0.05
+    assert "![robustness map](robustness.png)" in (camera / "summary.md").read_text()
+    rows = read_json(camera / "summary.json")["runs"]
+    for r in rows:
+        cfg = read_json(camera / r["name"] / "config.json")
+        assert [r[k] for k in ("pose_latency_s", "pose_noise_m", "pose_noise_rad", "camera_hz")] == [
+            cfg[k] for k in ("pose_latency_s", "pose_noise_m", "pose_noise_rad", "camera_hz")
+        ]
+    assert {r["estimator"] for r in rows} == {"auto"}
+    assert {r["estimator_used"] for r in rows} == {"none", "ekf"}  # none only for the perfect camera
+
+
+def test_the_robustness_table_holds_each_runs_metrics(camera: Path) -> None:
+    table = robustness_rows((camera / "summary.md").read_text())
+    assert table[0] == ["trajectory", "controller", "noise", "0 ms", "40 ms"]
+    body = {(row[1], row[2]): row for row in table[2:]}
+    assert len(body) == len(table) - 2 == 4
+    assert set(body) == {(c, n) for c in ("dob", "nodob") for n in ("0", "1 mm / 0.3°")}
+    runs = read_json(camera / "summary.json")["runs"]
+    assert len(runs) == 8
+    for r in runs:
+        cfg = read_json(camera / r["name"] / "config.json")
+        metrics = read_json(camera / r["name"] / "metrics.json")
+        noise = "1 mm / 0.3°" if cfg["pose_noise_m"] else "0"
+        row = body[cfg["controller"]["name"], noise]
+        assert row[0] == "circle"
+        rms, step = row[3 + [0.0, 0.04].index(cfg["pose_latency_s"])].split(" / ")
+        assert float(rms) == pytest.approx(1e3 * metrics["steady_rms_error_m"], rel=0.01), r["name"]
+        assert float(step) == pytest.approx(metrics["max_cmd_step_rad_s"], rel=0.01), r["name"]
+
+
+def test_a_single_camera_setting_draws_no_robustness_map(noisy: Path, camera: Path, tmp_path: Path) -> None:
+    import shutil
+
+    from wmr.campaign import robustness_map
+
+    assert not (noisy / "robustness.png").exists()
+    assert "Robustness map" not in (noisy / "summary.md").read_text()
+    assert robustness_map(read_json(noisy / "summary.json")["runs"]) is None
+    # A camera campaign's folder planned again with one camera setting: the old map goes.
+    shutil.copytree(camera, tmp_path / "out")
+    one = CAMERA.split("[[matrix]]")[0] + '[[matrix]]\ncontroller = ["dob", "nodob"]\npose_latency_s = 0.04\n'
+    (tmp_path / "one.toml").write_text(one)
+    run_campaign(load_campaign(tmp_path / "one.toml"), tmp_path / "out", progress=False, log=lambda _: None)
+    assert read_json(tmp_path / "out" / "summary.json")["finished_runs"] == 2
+    assert not (tmp_path / "out" / "robustness.png").exists()
+    assert "Robustness map" not in (tmp_path / "out" / "summary.md").read_text()
+
+
+def test_robustness_map_splits_what_varies_and_averages_the_seeds() -> None:
+    from wmr.campaign import robustness_map
+
+    base = {"controller": "dob", "controller_params": {}, "trajectory_params": {}, "disturbance": "none",
+            "load_kg": 0.0, "control_hz": 50.0, "camera_hz": 50.0, "pose_jitter_s": 0.0, "pose_dropout": 0.0,
+            "estimator": "auto", "duration": 4.0, "pose_noise_m": 0.0, "pose_noise_rad": 0.0,
+            "max_cmd_step_rad_s": 0.5}  # fmt: skip
+    rows = [
+        {**base, "trajectory": "circle", "pose_latency_s": 0.0, "steady_rms_error_m": 0.001},
+        {**base, "trajectory": "circle", "pose_latency_s": 0.0, "steady_rms_error_m": 0.003},  # another seed
+        {**base, "trajectory": "circle", "pose_latency_s": 0.0, "steady_rms_error_m": None},  # diverged
+        {**base, "trajectory": "circle", "pose_latency_s": 0.05, "steady_rms_error_m": math.nan},
+        {**base, "trajectory": "eight", "pose_latency_s": 0.05, "steady_rms_error_m": 0.004, "load_kg": 5.0},
+    ]
+    rmap = robustness_map(rows)
+    assert rmap is not None
+    assert rmap.groups == ("circle / payload 0 kg", "eight / payload 5 kg")
+    assert rmap.controllers == ("dob",) and rmap.latencies == (0.0, 0.05) and rmap.noises == ((0.0, 0.0),)
+    assert "camera 50 Hz" in rmap.fixed and "estimator auto" in rmap.fixed and "payload 0 kg" not in rmap.fixed
+    noise = (0.0, 0.0)
+    assert rmap.means["circle / payload 0 kg", "dob", 0.0, noise] == {
+        "steady_rms_error_m": pytest.approx(0.002),
+        "max_cmd_step_rad_s": 0.5,
+    }
+    assert math.isnan(rmap.means["circle / payload 0 kg", "dob", 0.05, noise]["steady_rms_error_m"])
+    assert ("eight / payload 5 kg", "dob", 0.0, noise) not in rmap.means
+    assert robustness_map([r for r in rows if r["pose_latency_s"] == 0.0]) is None
+
+
+def test_noise_levels_are_labelled_in_mm_and_degrees() -> None:
+    from wmr.campaign import noise_label
+
+    assert noise_label((0.0, 0.0)) == "0"
+    assert noise_label((0.0005, 0.0035)) == "0.5 mm / 0.2°"
+    assert noise_label((0.001, 0.005)) == "1 mm / 0.3°"
+    assert noise_label((0.002, 0.0)) == "2 mm / 0°"
+    assert noise_label((0.0, 0.001)) == "0 mm / 0.06°"
+
+
 def test_multi_loop_runs_report_every_loop(tmp_path: Path) -> None:
     (tmp_path / "l.toml").write_text(
         '[[matrix]]\nname = "load"\ntrajectory = ["square"]\ncontroller = ["dob"]\nloops = 3\nsettle_loops = 1\n'

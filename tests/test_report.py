@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 from typing import Any
 
@@ -125,3 +126,44 @@ def test_decimate_keeps_the_envelope() -> None:
     assert np.isnan(yd).any()  # the all-NaN stretch stays a gap
     _, short_y = decimate(t[:10], y[:10], 4000)
     assert short_y.size == 10
+
+
+def test_robustness_map_writes_every_cell_with_a_run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two groups x three controllers: a cell without runs stays blank, a diverged one says "–"."""
+    from matplotlib.axes import Axes
+
+    from wmr.campaign import RobustnessMap
+    from wmr.report import write_robustness
+
+    groups, controllers = ("circle", "eight"), ("dob", "nodob", "dob L1=20 L2=20")
+    latencies, noises = (0.0, 0.05, 0.1), ((0.0, 0.0), (0.001, 0.005))
+    means = {
+        (g, c, lat, n): {"steady_rms_error_m": 1e-3 * (1 + 10 * lat), "max_cmd_step_rad_s": 0.4 + 100 * n[0]}
+        for g in groups
+        for c in controllers
+        for lat in latencies
+        for n in noises
+    }
+    del means["eight", "nodob", 0.1, noises[1]]
+    means["circle", "dob", 0.1, noises[1]] = {"steady_rms_error_m": math.nan, "max_cmd_step_rad_s": math.inf}
+    means["circle", "dob", 0.0, noises[0]]["max_cmd_step_rad_s"] = 0.0
+    rmap = RobustnessMap(groups, controllers, latencies, noises, ("disturbance none", "payload 0 kg"), means)
+    written: list[str] = []
+    text = Axes.text
+
+    def recording_text(self: Axes, x: float, y: float, s: str, *args: Any, **kw: Any) -> Any:
+        written.append(s)
+        return text(self, x, y, s, *args, **kw)
+
+    monkeypatch.setattr(Axes, "text", recording_text)
+    path = tmp_path / "robustness.png"
+    write_robustness(rmap, path, "Campaign test.toml")
+    assert len(written) == 2 * len(means)  # one number per metric and cell with runs
+    assert written.count("–") == 2
+    assert "1.0" in written and "0.5" in written and "0" in written  # 1 mm; 0.5 rad/s; 0 rad/s
+    img = read_png(path)
+    height, width = img.shape[:2]
+    assert width >= 900 and height >= 800
+    grey = np.all(np.abs(img[..., :3] - 0.85) < 0.01, axis=-1)
+    assert grey.sum() > 500  # the diverged cells
+    assert Gcf.get_num_fig_managers() == 0

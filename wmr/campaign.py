@@ -25,7 +25,8 @@ resumes: a run whose folder holds metrics for the same resolved configuration is
 again, so an interrupted or crashed campaign continues where it stopped. ``force`` redoes
 every run. ``summary.json`` and ``summary.md`` are rewritten after every run; runs that
 differ only in their seed form a *cell* with mean and spread; ``comparison.png`` plots the
-steady error against the payload per controller.
+steady error against the payload per controller. A campaign that varies the camera (its
+latency or its noise) also gets ``robustness.png``, a map of the figures over latency and noise.
 """
 
 from __future__ import annotations
@@ -66,6 +67,15 @@ CELL_METRICS = (
     "max_cmd_step_rad_s",
     "steady_saturation_fraction",
 )
+#: The metrics of the robustness map: (key, scale to the shown unit, label with that unit).
+ROBUSTNESS_METRICS = (
+    ("steady_rms_error_m", 1e3, "steady RMS |e| (mm)"),
+    ("max_cmd_step_rad_s", 1.0, "largest steady command step (rad/s)"),
+)
+#: Settings besides the camera that give the robustness map a row pair of its own where they vary.
+_MAP_GROUP_KEYS = (
+    "disturbance", "load_kg", "control_hz", "camera_hz", "pose_jitter_s", "pose_dropout", "estimator", "duration",
+)  # fmt: skip
 
 #: Runs one planned run into the given (new or replaceable) folder and returns its metrics.
 Runner = Callable[["PlannedRun", Path, bool], dict[str, Any]]
@@ -361,6 +371,8 @@ def run_campaign(
 ) -> list[dict[str, Any]]:
     """Run every planned run into ``out/<name>/``; write ``summary.json``, ``summary.md``, ``comparison.png``.
 
+    A campaign that varies the camera's latency or noise also gets ``robustness.png``.
+
     Resumes a campaign folder of the same ``mode``: runs already finished with the same resolved
     configuration are skipped (``force`` redoes them). On Ctrl-C the finished runs stay, the
     summary of what finished is written (marked interrupted) and KeyboardInterrupt is re-raised.
@@ -513,6 +525,14 @@ def _config_summary(cfg: ExperimentConfig) -> dict[str, Any]:
         "control_hz": cfg.control_hz,
         "duration": cfg.duration,
         "seed": cfg.seed,
+        "pose_latency_s": cfg.pose_latency_s,
+        "pose_noise_m": cfg.pose_noise_m,
+        "pose_noise_rad": cfg.pose_noise_rad,
+        "camera_hz": cfg.camera_hz,
+        "pose_jitter_s": cfg.pose_jitter_s,
+        "pose_dropout": cfg.pose_dropout,
+        "estimator": cfg.estimator,
+        "estimator_used": cfg.estimator_used,
     }
 
 
@@ -541,6 +561,7 @@ def cell_stats(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
         entry: dict[str, Any] = {
             "cell": name,
             **{k: first[k] for k in ("trajectory", "controller", "disturbance", "load_kg", "control_hz", "duration")},
+            **{k: first.get(k) for k in ("pose_latency_s", "pose_noise_m", "pose_noise_rad", "camera_hz")},
             "controller_params": first.get("controller_params", {}),
             "trajectory_params": first.get("trajectory_params", {}),
             "n": len(members),
@@ -548,7 +569,7 @@ def cell_stats(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
             "n_finite": sum(bool(m.get("finite")) for m in members),
         }
         for key in CELL_METRICS:
-            vals = [float(m[key]) for m in members if isinstance(m.get(key), (int, float)) and math.isfinite(m[key])]
+            vals = _finite_values(members, key)
             entry[key] = (
                 {
                     "mean": statistics.fmean(vals),
@@ -563,12 +584,17 @@ def cell_stats(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
+def _finite_values(rows: Iterable[Mapping[str, Any]], key: str) -> list[float]:
+    return [float(r[key]) for r in rows if isinstance(r.get(key), (int, float)) and math.isfinite(r[key])]
+
+
 def write_summary(
     out: Path, campaign: Campaign, rows: list[dict[str, Any]], interrupted: bool = False, *, plot: bool = False
 ) -> None:
     """``summary.json`` (one row per finished run, one entry per cell) and ``summary.md``.
 
-    With ``plot``, also ``comparison.png`` (steady error against payload per controller).
+    With ``plot``, also ``comparison.png`` (steady error against payload per controller) and,
+    when the runs vary the camera, ``robustness.png`` with its table (see :func:`robustness_map`).
     """
     cells = cell_stats(rows)
     summary = {
@@ -602,6 +628,16 @@ def write_summary(
         write_comparison(cells, tmp, f"Campaign {Path(campaign.source).name}")
         os.replace(tmp, out / "comparison.png")
         lines += ["", "![steady error against payload](comparison.png)"]
+        rmap = robustness_map(rows)
+        if rmap is None:
+            (out / "robustness.png").unlink(missing_ok=True)  # left by an earlier plan of this campaign
+        else:
+            from wmr.report import write_robustness
+
+            tmp = out / f".robustness.png.tmp-{os.getpid()}"
+            write_robustness(rmap, tmp, f"Campaign {Path(campaign.source).name}")
+            os.replace(tmp, out / "robustness.png")
+            lines += ["", "## Robustness map", "", *robustness_table(rmap), "", "![robustness map](robustness.png)"]
     _write_atomic(out / "summary.md", "\n".join(lines) + "\n")
 
 
@@ -668,6 +704,113 @@ def loop_table(rows: Iterable[dict[str, Any]]) -> list[str]:
     for r in rows:
         vals = [_fmt(v, 1e3) for v in r["loop_rms_error_m"]] + [""] * (n - len(r["loop_rms_error_m"]))
         lines.append("| " + " | ".join(_md(x) for x in [str(r["name"]), *vals]) + " |")
+    return lines
+
+
+@dataclass(frozen=True)
+class RobustnessMap:
+    """The mean figures of a campaign's runs per group, controller, camera latency and noise.
+
+    ``groups`` name the row pairs of the map: the trajectory, plus the settings of
+    ``_MAP_GROUP_KEYS`` that vary; ``fixed`` words for the settings every run shares.
+    ``latencies`` are in s, ``noises`` (position std m, heading std rad) pairs, both ascending.
+    ``means[(group, controller, latency, noise)][metric]`` is the mean over that combination's
+    runs (over its seeds) of their finite values, NaN if none is finite; a combination without
+    runs is absent.
+    """
+
+    groups: tuple[str, ...]
+    controllers: tuple[str, ...]
+    latencies: tuple[float, ...]
+    noises: tuple[tuple[float, float], ...]
+    fixed: tuple[str, ...]
+    means: dict[tuple[str, str, float, tuple[float, float]], dict[str, float]]
+
+
+def _setting_words(key: str, value: Any) -> str:
+    if key == "load_kg":
+        return f"payload {value:g} kg"
+    if key in ("control_hz", "camera_hz"):
+        return f"{key.split('_')[0]} {value:g} Hz"
+    if key == "pose_jitter_s":
+        return f"jitter {1e3 * value:g} ms"
+    if key == "pose_dropout":
+        return f"dropout {value:.0%}"
+    if key == "duration":
+        return f"{value:g} s runs"
+    return f"{key} {value}"
+
+
+def _noise(row: Mapping[str, Any]) -> tuple[float, float]:
+    return float(row.get("pose_noise_m") or 0.0), float(row.get("pose_noise_rad") or 0.0)
+
+
+def noise_label(noise: tuple[float, float]) -> str:
+    """A camera noise level, position and heading std (m, rad), as ``0`` or ``1 mm / 0.3°``."""
+    metres, rad = noise
+    if not metres and not rad:
+        return "0"
+    deg = math.degrees(rad)
+    heading = f"{deg:.1f}".rstrip("0").rstrip(".") if deg >= 0.1 else f"{deg:.1g}"
+    return f"{1e3 * metres:.3g} mm / {heading}°"
+
+
+def robustness_map(rows: Iterable[dict[str, Any]]) -> RobustnessMap | None:
+    """The figures of ``rows`` over camera latency and noise; None unless the runs vary either."""
+    rows = list(rows)
+    latencies = sorted({float(r.get("pose_latency_s") or 0.0) for r in rows})
+    noises = sorted({_noise(r) for r in rows})
+    if len(latencies) < 2 and len(noises) < 2:
+        return None
+    varying = [k for k in _MAP_GROUP_KEYS if len({r.get(k) for r in rows}) > 1]
+    shared = {k: rows[0].get(k) for k in _MAP_GROUP_KEYS if k not in varying and k != "duration"}
+    fixed = [_setting_words(k, v) for k, v in shared.items() if v or k not in ("pose_jitter_s", "pose_dropout")]
+
+    def group(r: Mapping[str, Any]) -> str:
+        params = " ".join(
+            f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in (r.get("trajectory_params") or {}).items()
+        )
+        words = [" ".join([str(r["trajectory"]), params]).strip(), *(_setting_words(k, r.get(k)) for k in varying)]
+        return " / ".join(words)
+
+    members: dict[tuple[str, str, float, tuple[float, float]], list[dict[str, Any]]] = {}
+    for r in rows:
+        key = (group(r), controller_label(r), float(r.get("pose_latency_s") or 0.0), _noise(r))
+        members.setdefault(key, []).append(r)
+    means: dict[tuple[str, str, float, tuple[float, float]], dict[str, float]] = {}
+    for key, runs in members.items():
+        means[key] = {}
+        for metric, _, _ in ROBUSTNESS_METRICS:
+            vals = _finite_values(runs, metric)
+            means[key][metric] = statistics.fmean(vals) if vals else math.nan
+    return RobustnessMap(
+        tuple(dict.fromkeys(k[0] for k in members)),
+        tuple(dict.fromkeys(k[1] for k in members)),
+        tuple(latencies),
+        tuple(noises),
+        tuple(fixed),
+        means,
+    )
+
+
+def robustness_table(rmap: RobustnessMap) -> list[str]:
+    """The robustness map as Markdown: a row per group, controller and noise, a column per latency."""
+    metrics = " / ".join(label for _, _, label in ROBUSTNESS_METRICS)
+    lines = [
+        f"Mean over each combination's runs: {metrics}; camera latency across, camera noise (std of "
+        f"position / heading) down; {', '.join(rmap.fixed)}.",
+        "",
+    ]
+    head = ["trajectory", "controller", "noise", *(f"{1e3 * lat:g} ms" for lat in rmap.latencies)]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for g, ctrl, noise in itertools.product(rmap.groups, rmap.controllers, rmap.noises):
+        found = [rmap.means.get((g, ctrl, lat, noise)) for lat in rmap.latencies]
+        if not any(found):
+            continue
+        cells = [
+            "" if m is None else " / ".join(_fmt(m[k], scale) for k, scale, _ in ROBUSTNESS_METRICS) for m in found
+        ]
+        lines.append("| " + " | ".join(_md(x) for x in [g, ctrl, noise_label(noise), *cells]) + " |")
     return lines
 
 

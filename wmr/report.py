@@ -8,17 +8,26 @@ to a min/max envelope per bucket so chatter stays visible while drawing stays fa
 
 from __future__ import annotations
 
+import itertools
 import math
 import pathlib
-from typing import Any
+import textwrap
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from matplotlib import colormaps
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.cm import ScalarMappable
+from matplotlib.colors import LogNorm
 from matplotlib.figure import Figure
+from matplotlib.patches import Rectangle
 from matplotlib.ticker import FuncFormatter
 
 from wmr.sim import COLUMNS, RunResult
+
+if TYPE_CHECKING:
+    from wmr.campaign import RobustnessMap
 
 #: At most about this many points per plotted line.
 MAX_POINTS = 4000
@@ -321,3 +330,95 @@ def write_comparison(cells: list[dict[str, Any]], path: pathlib.Path, title: str
         fig.legend([handles[c] for c in names], names, loc="outside lower center", ncols=min(len(names), 6))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=_DPI, format="png")
+
+
+# --- a campaign's robustness map -------------------------------------------------------------
+
+_MAP_DPI = 100
+_C_NO_VALUE = "0.85"  #: a heat-map cell whose runs gave no finite value
+
+
+def _compact(v: float) -> str:
+    """A heat-map cell's number in few characters: ``12``, ``2.3``, ``0.41``; ``–`` if not finite."""
+    if not math.isfinite(v):
+        return "–"
+    if abs(v) >= 10:
+        return f"{v:.0f}"
+    if abs(v) >= 1:
+        return f"{v:.1f}"
+    return f"{v:.2g}"
+
+
+def _log_norm(values: list[float]) -> LogNorm:
+    """A log colour scale over the positive ``values``, at most four decades deep."""
+    pos = [v for v in values if math.isfinite(v) and v > 0]
+    hi = max(pos, default=1.0)
+    lo = max(min(pos, default=hi), hi * 1e-4)
+    if lo >= hi:
+        lo, hi = hi / 2.0, hi * 2.0
+    return LogNorm(lo, hi, clip=True)
+
+
+def write_robustness(rmap: RobustnessMap, path: pathlib.Path, title: str) -> None:
+    """``robustness.png``: heat maps of each controller's figures over camera latency and noise.
+
+    One column per controller; per group of :class:`wmr.campaign.RobustnessMap` (a trajectory,
+    and the other settings that vary) a row per metric of ``ROBUSTNESS_METRICS``: the steady
+    RMS error in mm and the largest steady command step in rad/s. x is the latency (ms) and y
+    the noise, as categories; each cell is the mean over its runs, written in the cell, "–"
+    when no run gave a finite value, blank without runs. Each metric has one log colour scale
+    over the whole figure, so colours compare across controllers and groups.
+    """
+    from wmr.campaign import ROBUSTNESS_METRICS, noise_label
+
+    nlat, nnoise = len(rmap.latencies), len(rmap.noises)
+    panels = list(itertools.product(rmap.groups, rmap.controllers))
+    has_run = {p: np.zeros((nnoise, nlat), dtype=bool) for p in panels}
+    grids = {(*p, key): np.full((nnoise, nlat), np.nan) for p in panels for key, _, _ in ROBUSTNESS_METRICS}
+    for (g, ctrl, lat, noise), means in rmap.means.items():
+        i, j = rmap.noises.index(noise), rmap.latencies.index(lat)
+        has_run[g, ctrl][i, j] = True
+        for key, scale, _ in ROBUSTNESS_METRICS:
+            grids[g, ctrl, key][i, j] = scale * means[key]
+    norms = {
+        key: _log_norm([float(v) for (*_, k), a in grids.items() if k == key for v in a.ravel()])
+        for key, _, _ in ROBUSTNESS_METRICS
+    }
+    cmap = colormaps["viridis"].with_extremes(bad="white")
+    ncols, nrows = len(rmap.controllers), len(rmap.groups) * len(ROBUSTNESS_METRICS)
+    size = (max(6.0, 2.5 * ncols + 1.8), max(4.5, 1.9 * nrows + 1.2))
+    fig = Figure(figsize=size, dpi=_MAP_DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    about = textwrap.fill(f"{', '.join(rmap.fixed)}; each cell: mean over its runs", width=round(9 * size[0]))
+    fig.suptitle(f"{title}: robustness to camera latency and noise\n{about}", fontsize="large")
+    axs = fig.subplots(nrows, ncols, squeeze=False)
+    fontsize = 9 if max(nlat, nnoise) <= 4 else 8 if max(nlat, nnoise) <= 6 else 7
+    for row, (g, (key, _, label)) in enumerate(itertools.product(rmap.groups, ROBUSTNESS_METRICS)):
+        norm = norms[key]
+        for col, ctrl in enumerate(rmap.controllers):
+            ax = axs[row, col]
+            grid = grids[g, ctrl, key]
+            shown = np.ma.masked_invalid(np.maximum(grid, norm.vmin or 0.0))  # a 0 is the lowest colour, not blank
+            ax.imshow(shown, cmap=cmap, norm=norm, origin="lower", aspect="auto")
+            for i, j in zip(*np.nonzero(has_run[g, ctrl]), strict=True):
+                v = float(grid[i, j])
+                if not math.isfinite(v):
+                    ax.add_patch(Rectangle((j - 0.5, i - 0.5), 1.0, 1.0, color=_C_NO_VALUE))
+                red, green, blue, _ = cmap(norm(v)) if math.isfinite(v) else (1.0, 1.0, 1.0, 1.0)
+                ink = "black" if 0.299 * red + 0.587 * green + 0.114 * blue > 0.5 else "white"
+                ax.text(j, i, _compact(v), ha="center", va="center", color=ink, fontsize=fontsize)
+            ax.set_xticks(range(nlat), [f"{1e3 * lat:g}" for lat in rmap.latencies])
+            ax.set_yticks(range(nnoise), [noise_label(n) for n in rmap.noises] if col == 0 else [])
+            if row == 0:
+                ax.set_title(textwrap.fill(ctrl, width=28))  # gains set by the campaign make long names
+            if row == nrows - 1:
+                ax.set_xlabel("camera latency (ms)")
+            if col == 0:
+                ax.set_ylabel(f"{g}\ncamera noise (std)")
+        unit_below = label.replace(" (", "\n(")
+        bar = fig.colorbar(ScalarMappable(norm, cmap), ax=list(axs[row]), label=unit_below, pad=0.01, fraction=0.04)
+        bar.ax.yaxis.set_major_formatter(_PLAIN)
+        lo, hi = bar.ax.get_ylim()
+        bar.ax.yaxis.set_minor_formatter(_minor_labels("123456789" if hi < 10 * lo else "25"))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=_MAP_DPI, format="png")
