@@ -153,6 +153,10 @@ def rows_from_wire(rs: Resolved, got: dict[str, list[Any]], t0: float) -> np.nda
                 st.dhat1, st.dhat2, d1, d2, dl1, dl2,
                 true_pose.x, true_pose.y, true_pose.theta, math.hypot(te1, te2), u_r, u_l, float(sat), payload,
                 ref.ax, ref.ay,
+                st.pose_age, ws.right if ws else 0.0, ws.left if ws else 0.0,
+                0.0, 0.0, 0.0,
+                (gd_r + gd_l) / 2.0, (gd_r - gd_l) / (2.0 * b), eta,
+                0.0, 0.0,
             )
         )  # fmt: skip
     rows.sort(key=lambda row: row[0])

@@ -119,6 +119,72 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
+class WheelLog:
+    """The wheel-speed samples of the last few seconds, for the mean over an interval."""
+
+    KEEP = 4096  #: samples kept at most (41 s at 100 Hz)
+
+    def __init__(self) -> None:
+        self.samples: list[tuple[float, float, float]] = []  #: (t_end, w_r, w_l), oldest first
+
+    def clear(self) -> None:
+        self.samples.clear()
+
+    def add(self, t: float, w_r: float, w_l: float) -> bool:
+        """Append a sample; False (ignored) if it is not finite or not newer than the newest."""
+        if not (math.isfinite(t) and math.isfinite(w_r) and math.isfinite(w_l)):
+            return False
+        if self.samples and t <= self.samples[-1][0]:
+            return False  # a repeat or out of order: the interval it covers is already accounted for
+        self.samples.append((t, w_r, w_l))
+        if len(self.samples) > self.KEEP:
+            del self.samples[: self.KEEP // 2]
+        return True
+
+    def trim(self, before: float) -> None:
+        """Drop samples older than ``before`` (keeping one, whose end starts the next interval)."""
+        log = self.samples
+        if len(log) > 64 and log[0][0] < before:
+            j = bisect.bisect_left([e[0] for e in log], before)
+            del log[: max(0, j - 1)]
+
+    def mean(self, t0: float, t1: float) -> tuple[float, float] | None:
+        """Mean measured wheel speeds (rad/s) over (t0, t1], weighting each sample by its overlap.
+
+        Samples are means over the interval ending at their time; the newest one is taken to
+        hold on past its end. None if no sample is known.
+        """
+        log = self.samples
+        if not log:
+            return None
+        if not t1 > t0:
+            return log[-1][1], log[-1][2]
+        acc_r = acc_l = total = 0.0
+        # Walk back from the newest sample; sample i covers (t_end[i-1], t_end[i]].
+        i = len(log) - 1
+        while i >= 1 and log[i - 1][0] >= t1:
+            i -= 1
+        while i >= 1:
+            t_end, wr, wl = log[i]
+            lo, hi = max(log[i - 1][0], t0), min(t_end, t1)
+            if hi > lo:
+                acc_r += wr * (hi - lo)
+                acc_l += wl * (hi - lo)
+                total += hi - lo
+            if log[i - 1][0] <= t0:
+                break
+            i -= 1
+        last_end, wr, wl = log[-1]
+        if t1 > last_end:  # beyond the newest sample: it holds
+            lo = max(last_end, t0)
+            acc_r += wr * (t1 - lo)
+            acc_l += wl * (t1 - lo)
+            total += t1 - lo
+        if total <= 0.0:
+            return log[-1][1], log[-1][2]
+        return acc_r / total, acc_l / total
+
+
 class SlipEkf:
     """The slip-aware EKF with a re-filtered history; see the module docstring."""
 
@@ -139,7 +205,7 @@ class SlipEkf:
         self._hist: list[_Entry] = []
         self._wheels = (0.0, 0.0)  # newest wheel sample, rad/s
         self._wheel_t = math.nan  # its time
-        self._wheel_log: list[tuple[float, float, float]] = []  # (t_end, w_r, w_l), for wheel_mean
+        self._wheel_log = WheelLog()
         self._offset = np.zeros(3)  # output smoothing: correction not yet shown, (x, y, theta)
         self._offset_t = math.nan
         self._last_accept = math.nan  # capture time of the newest accepted pose
@@ -161,13 +227,8 @@ class SlipEkf:
 
     def wheels(self, t: float, w_r: float, w_l: float) -> None:
         """A wheel-speed sample: the mean speeds (rad/s) over the interval that ends at ``t`` (s)."""
-        if not (math.isfinite(t) and math.isfinite(w_r) and math.isfinite(w_l)):
+        if not self._wheel_log.add(t, w_r, w_l):
             return
-        if math.isfinite(self._wheel_t) and t <= self._wheel_t:
-            return  # a repeat or out of order: the interval it covers is already accounted for
-        self._wheel_log.append((t, w_r, w_l))
-        if len(self._wheel_log) > 4096:
-            del self._wheel_log[:2048]
         self._wheels, self._wheel_t = (w_r, w_l), t
         if not self._hist:
             return
@@ -241,40 +302,8 @@ class SlipEkf:
         return Pose(float(x[0] + off[0]), float(x[1] + off[1]), float(x[2] + off[2]))
 
     def wheel_mean(self, t0: float, t1: float) -> tuple[float, float] | None:
-        """Mean measured wheel speeds (rad/s) over (t0, t1], weighting each sample by its overlap.
-
-        Samples are means over the interval ending at their time; the newest one is taken to
-        hold on past its end. None if no sample is known.
-        """
-        log = self._wheel_log
-        if not log:
-            return None
-        if not t1 > t0:
-            return log[-1][1], log[-1][2]
-        acc_r = acc_l = total = 0.0
-        # Walk back from the newest sample; sample i covers (t_end[i-1], t_end[i]].
-        i = len(log) - 1
-        while i >= 1 and log[i - 1][0] >= t1:
-            i -= 1
-        while i >= 1:
-            t_end, wr, wl = log[i]
-            lo, hi = max(log[i - 1][0], t0), min(t_end, t1)
-            if hi > lo:
-                acc_r += wr * (hi - lo)
-                acc_l += wl * (hi - lo)
-                total += hi - lo
-            if log[i - 1][0] <= t0:
-                break
-            i -= 1
-        last_end, wr, wl = log[-1]
-        if t1 > last_end:  # beyond the newest sample: it holds
-            lo = max(last_end, t0)
-            acc_r += wr * (t1 - lo)
-            acc_l += wl * (t1 - lo)
-            total += t1 - lo
-        if total <= 0.0:
-            return log[-1][1], log[-1][2]
-        return acc_r / total, acc_l / total
+        """Mean measured wheel speeds over (t0, t1]: see :meth:`WheelLog.mean`."""
+        return self._wheel_log.mean(t0, t1)
 
     @property
     def status(self) -> EstimatorStatus:
@@ -301,7 +330,7 @@ class SlipEkf:
         cov = np.diag([p.pose_sigma_m**2, p.pose_sigma_m**2, p.pose_sigma_rad**2, 0.02**2, 0.1**2, 0.02**2])
         self._hist = [_Entry(t, 1, (float(z[0]), float(z[1]), float(z[2])), x, cov)]
         # Wheel samples newer than the capture carry the state forward at once.
-        for t_end, wr, wl in self._wheel_log:
+        for t_end, wr, wl in self._wheel_log.samples:
             if t_end > t:
                 last = self._hist[-1]
                 xn, pn = self._predict(last.x, last.p, t_end - last.t, wr, wl)
@@ -403,10 +432,7 @@ class SlipEkf:
         if len(h) > 2 and h[1].t < cut:
             i = bisect.bisect_left([e.t for e in h], cut)
             del h[: max(0, i - 1)]
-        log = self._wheel_log
-        if len(log) > 64 and log[0][0] < cut - 1.0:
-            j = bisect.bisect_left([e[0] for e in log], cut - 1.0)
-            del log[: max(0, j - 1)]
+        self._wheel_log.trim(cut - 1.0)
 
     def _offset_at(self, t: float) -> np.ndarray:
         if self.p.smooth_s <= 0.0 or not math.isfinite(self._offset_t):
@@ -432,22 +458,20 @@ class NoEstimator:
     name = "none"
 
     def __init__(self) -> None:
-        self._ekf = SlipEkf()  # only its wheel log is used
+        self._wheel_log = WheelLog()
         self.reset()
 
     def params(self) -> dict[str, Any]:
         return {"name": self.name}
 
     def reset(self) -> None:
-        self._ekf.reset()
+        self._wheel_log.clear()
         self.newest: tuple[float, Pose] | None = None
         self._latency = math.nan
         self.accepted = 0
 
     def wheels(self, t: float, w_r: float, w_l: float) -> None:
-        self._ekf._wheel_log.append((t, w_r, w_l))
-        if len(self._ekf._wheel_log) > 4096:
-            del self._ekf._wheel_log[:2048]
+        self._wheel_log.add(t, w_r, w_l)
 
     def camera(self, t_capture: float, pose: Pose, t_arrival: float) -> str:
         if not (math.isfinite(t_capture) and all(map(math.isfinite, pose))):
@@ -459,7 +483,7 @@ class NoEstimator:
         return "accepted"
 
     def wheel_mean(self, t0: float, t1: float) -> tuple[float, float] | None:
-        return self._ekf.wheel_mean(t0, t1)
+        return self._wheel_log.mean(t0, t1)
 
     @property
     def last_capture(self) -> float:
