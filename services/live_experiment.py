@@ -119,9 +119,12 @@ def rows_from_wire(rs: Resolved, got: dict[str, list[Any]], t0: float) -> np.nda
     state_t = [m.stamp for m in states]
     rows = []
     for st in got["controller/status"]:
-        if st.state != "running" or st.pose_stamp not in poses or st.pose_stamp not in cmds:
+        # The pose the step used: the estimate the status carries, or (no estimator, and
+        # recordings from before it) the camera pose the step answered.
+        if st.state != "running" or st.pose_stamp not in cmds or not (st.estimator or st.pose_stamp in poses):
             continue
-        pose, cmd = poses[st.pose_stamp], cmds[st.pose_stamp]
+        pose = CorePose(st.x, st.y, st.theta) if st.estimator else poses[st.pose_stamp]
+        cmd = cmds[st.pose_stamp]
         t_run = st.pose_stamp - t0
         ref = rs.trajectory.sample(t_run)
         tr = _at(truth, truth_t, st.pose_stamp)
@@ -154,9 +157,9 @@ def rows_from_wire(rs: Resolved, got: dict[str, list[Any]], t0: float) -> np.nda
                 true_pose.x, true_pose.y, true_pose.theta, math.hypot(te1, te2), u_r, u_l, float(sat), payload,
                 ref.ax, ref.ay,
                 st.pose_age, ws.right if ws else 0.0, ws.left if ws else 0.0,
-                0.0, 0.0, 0.0,
+                st.slip_v, st.slip_w, st.slip_lat,
                 (gd_r + gd_l) / 2.0, (gd_r - gd_l) / (2.0 * b), eta,
-                0.0, 0.0,
+                float(st.poses_rejected), float(st.estimator_reinits),
             )
         )  # fmt: skip
     rows.sort(key=lambda row: row[0])

@@ -57,6 +57,7 @@ from wmr.messages import (
     encode,
 )
 from wmr.trajectories import make_trajectory
+from wmr.tune import LIVE_TUNING
 
 ROBOT = "t1"
 # Wall-clock sensitive: `make test` runs these alone, after the parallel part.
@@ -194,7 +195,11 @@ def at_circle_start() -> tuple[float, float, float]:
 
 @pytest.fixture
 def cfg(tmp_path: Path) -> ControllerConfig:
-    return ControllerConfig(deadman_s=0.2, idle_hz=10.0, ramp_s=0.5, state_file=tmp_path / "controller.json")
+    # The pose-driven loop (one step per pose, no estimator) and the core's default gains; the
+    # estimator's loop has its own tests below.
+    return ControllerConfig(
+        deadman_s=0.2, idle_hz=10.0, ramp_s=0.5, state_file=tmp_path / "controller.json", tuned=None, estimator="none"
+    )
 
 
 async def ask(session: zenoh.Session, suffix: str, req: Any, timeout: float = 2.0) -> CommandReply:
@@ -703,8 +708,12 @@ def test_config_defaults_and_precedence(monkeypatch: pytest.MonkeyPatch, tmp_pat
         monkeypatch.delenv(f"WMR_CONTROLLER_{field.upper()}", raising=False)
     monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path))
     c = config_from(ns(), {})
-    assert (c.deadman_s, c.idle_hz, c.ramp_s, c.resume) == (0.2, 10.0, 0.5, True)
+    # The estimator rides through lost frames on the wheels: half a second without a camera pose.
+    assert (c.deadman_s, c.idle_hz, c.ramp_s, c.resume) == (0.5, 10.0, 0.5, True)
     assert (c.r, c.b, c.wheel_speed_limit) == (0.06, 0.155, 10.0)
+    assert (c.tuned, c.estimator) == (LIVE_TUNING, "")
+    c = config_from(build_parser().parse_args(["--robot", "r1", "--tuned", "", "--estimator", "none"]), {})
+    assert (c.tuned, c.estimator) == (None, "none")
     assert c.state_file == tmp_path / "wmr" / "r1" / "controller.json"
     monkeypatch.delenv("XDG_STATE_HOME")
     assert config_from(ns(), {}).state_file == Path.home() / ".local/state/wmr/r1/controller.json"
@@ -735,6 +744,8 @@ def test_config_defaults_and_precedence(monkeypatch: pytest.MonkeyPatch, tmp_pat
         ({"idle_hz": "nan"}, {}, {}, ["idle_hz", "--idle-hz", "finite"]),
         ({"r": "0"}, {}, {}, ["r (flag --wheel-radius)"]),
         ({}, {"state_file": 3}, {}, ["state_file"]),
+        ({}, {"estimator": "ukf"}, {}, ["estimator (config file)", "ekf, none", "'ukf'"]),
+        ({}, {}, {"WMR_CONTROLLER_ESTIMATOR": "kalman"}, ["WMR_CONTROLLER_ESTIMATOR", "kalman"]),
     ],
 )
 def test_bad_config_names_the_field(
@@ -767,7 +778,7 @@ def test_help_lists_every_flag_and_default(capsys: pytest.CaptureFixture[str]) -
     assert out.startswith("usage: wmr controller")
     for flag in ("--robot", "--connect", "--config", "--log-level", *(f for _, f, _ in CONFIG_FIELDS.values())):
         assert flag in out, flag
-    for default in ("(default 0.2)", "(default 10.0)", "(default 0.5)", "(default 0.06)", "(default 0.155)",
+    for default in ("live_camera.toml", "(default 10.0)", "(default 0.5)", "(default 0.06)", "(default 0.155)",
                     "XDG_STATE_HOME", "(default sim)", "(default INFO)", "--no-resume"):  # fmt: skip
         assert default in out, default
 

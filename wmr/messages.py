@@ -103,6 +103,17 @@ class ControllerStatus(Message, frozen=True):
     dhat2: MPerS = 0.0
     saturated: bool = False
     mode: str = ""  #: the control law's own mode: "track", "init", "hold", "invalid-input"
+    estimator: str = ""  #: "ekf" (steps at the wheel-feedback rate on the estimated pose) or "none"
+    x: Metres = 0.0  #: the pose the step used: the estimate at ``pose_stamp`` (ekf) or the camera's
+    y: Metres = 0.0
+    theta: Radians = 0.0
+    pose_latency: Seconds = 0.0  #: median arrival minus capture time of the last camera poses
+    poses_rejected: int = 0  #: camera poses the estimator's innovation gate refused (since start)
+    poses_too_old: int = 0  #: camera poses older than the estimator's history (since start)
+    estimator_reinits: int = 0  #: re-initialisations (first pose, marker found again, gate lost)
+    slip_v: MPerS = 0.0  #: estimated slip: speed, m/s
+    slip_w: RadPerS = 0.0  #: yaw, rad/s
+    slip_lat: MPerS = 0.0  #: lateral, m/s
 
 
 class SimTruth(Message, frozen=True):

@@ -259,7 +259,7 @@ def settings_toml(tr: Trial, setup: TuneSetup, header: Iterable[str] = ()) -> st
     return "\n".join(lines) + "\n"
 
 
-def load_settings(path: Path) -> dict[str, Any]:
+def load_settings(path: Path, what: str = "--config") -> dict[str, Any]:
     """Experiment settings from a TOML file (a ``wmr tune`` output or hand-written); ConfigError if bad."""
     import dataclasses
     import tomllib
@@ -267,13 +267,13 @@ def load_settings(path: Path) -> dict[str, Any]:
     try:
         data = tomllib.loads(path.read_text())
     except OSError as exc:
-        raise ConfigError(f"--config {path}: cannot read it ({exc.strerror or exc})") from None
+        raise ConfigError(f"{what} {path}: cannot read it ({exc.strerror or exc})") from None
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"--config {path}: not valid TOML ({exc})") from None
+        raise ConfigError(f"{what} {path}: not valid TOML ({exc})") from None
     known = {f.name for f in dataclasses.fields(ExperimentConfig)}
     unknown = sorted(set(data) - known)
     if unknown:
-        raise ConfigError(f"--config {path}: unknown settings {unknown}; settings are {sorted(known)}")
+        raise ConfigError(f"{what} {path}: unknown settings {unknown}; settings are {sorted(known)}")
     return data
 
 
@@ -281,3 +281,63 @@ def check_setup(setup: TuneSetup) -> None:
     """ConfigError if the setup cannot be simulated (checked once, before any run)."""
     ExperimentConfig(**setup.base(), trajectory="circle")
     replace(setup)
+
+
+#: The tuning the live stack runs with by default: ``wmr tune`` on the simulated stack's
+#: camera as `wmr up` measures it (see the file's header for the command).
+LIVE_TUNING = Path(__file__).with_name("data") / "live_camera.toml"
+
+#: The settings of a tuning file that the live services take (the rest describe a simulation).
+LIVE_KEYS = ("controller", "controller_params", "estimator", "estimator_params")
+
+
+@dataclass(frozen=True)
+class Tuning:
+    """The part of a ``wmr tune`` file that a live controller uses: its law's gains and the
+    estimator's settings. ``gains_for`` puts the gains under a start request's own."""
+
+    controller: str = ""  #: the law the gains are for ("" for none)
+    controller_params: dict[str, Any] = field(default_factory=dict)
+    estimator: str = ""  #: "" = not set by the file
+    estimator_params: dict[str, Any] = field(default_factory=dict)
+    source: str = ""  #: the file it came from
+
+    def gains_for(self, controller: str, params: dict[str, Any]) -> dict[str, Any]:
+        """``params`` over this tuning's gains when ``controller`` is the law they are for."""
+        return {**self.controller_params, **params} if controller == self.controller else dict(params)
+
+
+def load_tuning(path: Path | None, r: float = 0.06, b: float = 0.155) -> Tuning:
+    """The live settings of a ``wmr tune`` file (None: no tuning); ConfigError naming what is wrong."""
+    if path is None:
+        return Tuning()
+    from wmr.controllers import make_controller
+    from wmr.estimator import ESTIMATORS, make_estimator
+    from wmr.params import RobotParams
+
+    data = load_settings(Path(path), "tuning")
+    other = sorted(set(data) - set(LIVE_KEYS))
+    if other:
+        raise ConfigError(
+            f"tuning {path}: {other} describe a simulation, not the live controller; "
+            f"a tuning for the live stack holds only {list(LIVE_KEYS)}"
+        )
+    ctrl = data.get("controller", "")
+    gains = data.get("controller_params", {})
+    est = data.get("estimator", "")
+    est_p = data.get("estimator_params", {})
+    if not isinstance(ctrl, str) or not isinstance(est, str):
+        raise ConfigError(f"tuning {path}: controller and estimator must be names (strings)")
+    if not isinstance(gains, dict) or not isinstance(est_p, dict):
+        raise ConfigError(f"tuning {path}: controller_params and estimator_params must be tables")
+    if gains and not ctrl:
+        raise ConfigError(f"tuning {path}: controller_params without the controller they are for")
+    if est and est not in ESTIMATORS:
+        raise ConfigError(f"tuning {path}: unknown estimator {est!r}; choose one of {', '.join(ESTIMATORS)}")
+    try:
+        if ctrl:
+            make_controller(ctrl, RobotParams(r=r, b=b), dict(gains))
+        make_estimator(est or "ekf", dict(est_p), r, b)
+    except (ConfigError, TypeError, ValueError) as exc:
+        raise ConfigError(f"tuning {path}: {exc}") from None
+    return Tuning(ctrl, dict(gains), est, dict(est_p), str(path))

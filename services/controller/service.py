@@ -6,20 +6,28 @@ what a live loop needs and the offline simulation does not:
 
 - states ``idle``, ``running``, ``deadman`` (a run is active but there is no usable pose) and
   ``estop`` (zero command until ``controller/clear``);
-- the run clock: ``t0`` is the wall-clock time of the start reply and each pose is controlled at
-  ``t_run = pose.stamp - t0`` (its capture time, not its arrival time);
-- a deadman: no valid pose for ``deadman_s`` (or a pose with ``marker_lost``) gives a zero
-  command; when poses return the law is reset, so its observer never integrates over the gap;
+- the pose estimator (``estimator = "ekf"``, the default): camera poses, late and noisy, and the
+  wheel speeds of ``wheels/state`` go into :class:`wmr.estimator.SlipEkf`, and the law steps once
+  per wheel state (the MCU's 100 Hz) on the pose estimated for that instant, at
+  ``t_run = now - t0``. With ``estimator = "none"`` it steps once per camera pose at the pose's
+  capture time, ``t_run = pose.stamp - t0``. ``t0`` is the wall-clock time of the start reply;
+- the observer is told the wheel speeds measured over each step's interval, so the inner loop's
+  lag and the camera's latency are not read as disturbance;
+- a deadman: no accepted camera pose captured in the last ``deadman_s`` (or no wheel state for
+  0.5 s with the estimator) gives a zero command; when poses return the law is reset, so its
+  observer never integrates over the gap. With ``estimator = "none"`` a ``marker_lost`` pose
+  zeroes the command at once; the estimator rides through lost frames on the wheels;
 - bumpless transfer: after a start, a resume, a gains change or a process restart the command
   ramps linearly over ``ramp_s`` from the measured wheel speeds to the law's command;
 - persistence: the run is written atomically to ``state_file`` on every command, and a restarted
-  process resumes it with the same ``t0``.
+  process resumes it with the same ``t0``;
+- a tuning (``tuned``, a ``wmr tune`` file; by default the one shipped for the simulated stack's
+  camera): its gains sit under a start request's own for the law they are for, and its
+  estimator settings are the estimator's.
 
-During a ramp the law is reset before every step, so it runs as its feedback and feed-forward
-part only (mode ``init``): a disturbance observer that was fed the law's command while the
-wheels got the blended one would see the difference as a disturbance and integrate it (wind-up),
-so at the end of the ramp the command would jump. The first step after the ramp sends the law's
-command in full and the observer starts from there.
+During a ramp the observer compares the error's change with the wheels' measured speeds, so
+the blended command does not wind it up. Only without a wheel measurement is the law reset
+before every ramped step (feedback and feed-forward only, mode ``init``).
 """
 
 from __future__ import annotations
@@ -31,7 +39,9 @@ import json
 import logging
 import math
 import os
+import statistics
 import time
+from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,6 +57,7 @@ from services.runtime import (
 )
 from wmr.controllers import CONTROLLERS, Controller, clamp_wheels, make_controller
 from wmr.errors import ConfigError, require_non_negative, require_positive
+from wmr.estimator import ESTIMATORS, make_estimator
 from wmr.messages import (
     CommandReply,
     ControllerStatus,
@@ -60,7 +71,9 @@ from wmr.messages import (
 )
 from wmr.params import RobotParams
 from wmr.trajectories import TRAJECTORIES, Trajectory, Waypoints, make_trajectory
+from wmr.tune import LIVE_TUNING, Tuning, load_tuning
 from wmr.types import Pose as CorePose
+from wmr.types import WheelCommand as WheelCommandCore
 
 log = logging.getLogger("wmr.controller")
 
@@ -87,7 +100,7 @@ def default_state_file(robot: str) -> Path:
 class ControllerConfig:
     """Settings of the controller service. From a TOML file, then env, then flags."""
 
-    deadman_s: float = 0.2  #: no valid pose for this long while running -> zero command, s
+    deadman_s: float = 0.5  #: no accepted pose captured for this long while running -> zero command, s
     idle_hz: float = 10.0  #: rate of zero commands and status while not running, Hz
     ramp_s: float = 0.5  #: bumpless-transfer ramp from the measured wheel speeds, s (0: none)
     state_file: Path | None = None  #: where the run is persisted (None: not persisted)
@@ -95,8 +108,12 @@ class ControllerConfig:
     r: float = RobotParams.r  #: wheel radius the law assumes, m
     b: float = RobotParams.b  #: half track the law assumes, m
     wheel_speed_limit: float = RobotParams.wheel_speed_limit  #: largest set-point, rad/s
+    tuned: Path | None = LIVE_TUNING  #: a ``wmr tune`` file: gains and estimator settings (None: none)
+    estimator: str = ""  #: "ekf" or "none"; "" = the tuning's, else "ekf"
 
     def __post_init__(self) -> None:
+        if self.estimator and self.estimator not in ESTIMATORS:
+            raise ConfigError(f"estimator must be one of {', '.join(ESTIMATORS)}, got {self.estimator!r}")
         require_positive("deadman_s", self.deadman_s)
         require_positive("idle_hz", self.idle_hz)
         require_non_negative("ramp_s", self.ramp_s)
@@ -118,6 +135,12 @@ CONFIG_FIELDS: dict[str, tuple[str, str, str]] = {
     "r": ("positive", "--wheel-radius", "wheel radius the control law assumes, m"),
     "b": ("positive", "--half-track", "half the track width the control law assumes, m"),
     "wheel_speed_limit": ("positive", "--wheel-speed-limit", "largest wheel-speed set-point, rad/s"),
+    "tuned": ("path", "--tuned", "`wmr tune` file with the gains and estimator settings (empty = core defaults)"),
+    "estimator": (
+        "choice",
+        "--estimator",
+        f"pose estimator: {' or '.join(ESTIMATORS)} (default: the tuning's, else ekf)",
+    ),
 }
 
 
@@ -136,6 +159,11 @@ def _coerce(field: str, kind: str, raw: Any, source: str) -> Any:
         if text in ("0", "false", "no", "off"):
             return False
         raise ConfigError(f"{name} must be true or false, got {raw!r}")
+    if kind == "choice":
+        text = str(raw).strip()
+        if text not in ESTIMATORS:
+            raise ConfigError(f"{name} must be one of {', '.join(ESTIMATORS)}, got {raw!r}")
+        return text
     if kind == "path":
         if not isinstance(raw, (str, os.PathLike)):
             raise ConfigError(f"{name} must be a file path, got {raw!r}")
@@ -242,7 +270,7 @@ class Run:
         return min(ends) if ends else None
 
 
-def build_run(data: Mapping[str, Any], robot: RobotParams) -> Run:
+def build_run(data: Mapping[str, Any], robot: RobotParams, tuning: Tuning | None = None) -> Run:
     """A Run from its persisted form (``Run.to_dict``). Raises ConfigError / ValueError."""
     t0 = data.get("t0")
     if isinstance(t0, bool) or not isinstance(t0, (int, float)) or not math.isfinite(t0) or t0 < 0:
@@ -257,7 +285,8 @@ def build_run(data: Mapping[str, Any], robot: RobotParams) -> Run:
     if isinstance(duration, bool) or not isinstance(duration, (int, float)) or not duration >= 0:
         raise ValueError(f"duration_s {duration!r} is not a duration")
     traj = make_trajectory(traj_p.pop("name"), **traj_p)
-    ctrl = make_controller(ctrl_p.pop("name"), robot, ctrl_p)
+    name = ctrl_p.pop("name")
+    ctrl = make_controller(name, robot, tuning.gains_for(name, ctrl_p) if tuning else ctrl_p)
     return Run(traj, ctrl, float(t0), float(duration))
 
 
@@ -292,6 +321,13 @@ class ControllerService:
         self.node = node
         self.cfg = cfg
         self.clock = clock
+        self.tuning = load_tuning(cfg.tuned, cfg.r, cfg.b)
+        self.estimator = cfg.estimator or self.tuning.estimator or "ekf"
+        est_params = self.tuning.estimator_params if self.estimator == "ekf" else {}
+        self.est = make_estimator(self.estimator, est_params, cfg.r, cfg.b)
+        self.latencies: deque[float] = deque(maxlen=60)  #: arrival - capture of the last camera poses
+        self.t_prev_step = math.nan  #: the time the previous step was for (its wheels start there)
+        self.accept_from = -math.inf  #: camera poses captured before this are ignored (estimator)
         self.state = IDLE
         self.reason = "no run"
         self.deadman_cause = ""  #: "no pose", "marker lost" or "step failed: ..."
@@ -355,6 +391,18 @@ class ControllerService:
     def on_wheels(self, ws: WheelState) -> None:
         self.wheels = ws
         self.wheels_arrival = time.monotonic()
+        if not all(math.isfinite(v) for v in (ws.stamp, ws.right, ws.left)):
+            return
+        self.est.wheels(ws.stamp, ws.right, ws.left)
+        if self.estimator == "ekf" and self.run is not None and self.state == RUNNING:
+            t = self.clock()
+            pose = self.est.pose_at(t) if self.pose_usable(t) else None
+            if pose is not None:  # else the deadman decides (tick)
+                self.step(t, pose, t, t)
+
+    def pose_usable(self, t: float) -> bool:
+        """Whether an accepted camera pose was captured within deadman_s of ``t``."""
+        return t - self.newest_valid_stamp <= self.cfg.deadman_s
 
     def wheels_fresh(self) -> bool:
         """Whether a wheel state arrived in the last WHEEL_STATE_MAX_AGE_S."""
@@ -377,12 +425,18 @@ class ControllerService:
         if p.stamp > t + MAX_POSE_AHEAD_S:
             self.node.reject(key, f"pose stamped {p.stamp - t:.3f} s in the future (clock skew?)")
             return
+        if self.estimator == "ekf":
+            self.on_pose_estimated(p, t)
+            return
         if self.newest_pose is not None and p.stamp <= self.newest_pose.stamp:
             self.node.reject(key, f"pose stamp {p.stamp} not newer than {self.newest_pose.stamp}")
             return
         self.newest_pose = p
         age = t - p.stamp
         prev_valid = self.newest_valid_stamp
+        if not p.marker_lost:
+            self.est.camera(p.stamp, CorePose(p.x, p.y, p.theta), t)
+            self.latencies.append(age)
         if not p.marker_lost and age <= self.cfg.deadman_s:
             self.newest_valid_stamp = p.stamp
         if self.run is None or self.state not in (RUNNING, DEADMAN):
@@ -394,28 +448,58 @@ class ControllerService:
             return  # too old to act on; the deadman timer sees that no fresh pose comes
         if self.state == DEADMAN:
             self.resume(t, p.stamp - max(prev_valid, self.running_since))
-        self.step(p, t)
+        self.step(p.stamp, CorePose(p.x, p.y, p.theta), p.stamp, t)
+
+    def on_pose_estimated(self, p: Pose, t: float) -> None:
+        """A camera pose for the estimator; the steps come with the wheel states."""
+        if self.newest_pose is None or p.stamp > self.newest_pose.stamp:
+            self.newest_pose = p
+        if p.marker_lost:
+            return  # a lost frame: the estimator carries on with the wheels; the deadman watches the time
+        if p.stamp < self.accept_from:
+            return  # captured before the run's start: the robot may have been put elsewhere since
+        prev_valid = self.newest_valid_stamp
+        verdict = self.est.camera(p.stamp, CorePose(p.x, p.y, p.theta), t)
+        if verdict == "invalid":
+            self.node.reject(self.node.key("pose"), "pose the estimator cannot use")
+            return
+        self.latencies.append(t - p.stamp)
+        if verdict in ("init", "accepted"):
+            self.newest_valid_stamp = max(self.newest_valid_stamp, p.stamp)
+        if (
+            self.run is not None
+            and self.state == DEADMAN
+            and self.deadman_cause in ("no pose", "marker lost")
+            and self.pose_usable(t)
+            and self.wheels_fresh()
+        ):
+            self.resume(t, p.stamp - max(prev_valid, self.running_since))
 
     # --- control ----------------------------------------------------------------------------
 
-    def step(self, p: Pose, t: float) -> None:
+    def step(self, t_used: float, pose: CorePose, pose_stamp: float, t: float) -> None:
+        """One law step on ``pose``, the robot's pose at ``t_used`` (wall clock); ``pose_stamp``
+        labels the command and status (the camera pose's stamp, or the estimate's time)."""
         run = self.run
         assert run is not None
-        t_run = p.stamp - run.t0
+        t_run = t_used - run.t0
         end = run.end()
         if end is not None and t_run >= end:
-            self.finish(t, end, p.stamp)
+            self.finish(t, end, pose_stamp)
             return
+        prev, self.t_prev_step = self.t_prev_step, t_used
+        wheels = self.est.wheel_mean(prev, t_used) if math.isfinite(prev) and self.wheels_fresh() else None
         try:
             ref = run.trajectory.sample(t_run)
-            if self.ramp is not None:
+            if self.ramp is not None and wheels is None:
                 run.controller.reset()  # feedback + feed-forward only while ramping (see module doc)
-            right, left = run.controller.step(t_run, CorePose(p.x, p.y, p.theta), ref)
+            measured = WheelCommandCore(*wheels) if wheels is not None else None
+            right, left = run.controller.step(t_run, pose, ref, measured)
         except Exception as exc:  # the core does not raise on finite input; never let it kill the loop
             self.step_errors += 1
             if self.step_errors <= 5 or self.step_errors % 1000 == 0:
                 log.exception("control step failed (%d so far)", self.step_errors)
-            self.enter_deadman(f"step failed: {type(exc).__name__}: {exc}", t, pose_stamp=p.stamp)
+            self.enter_deadman(f"step failed: {type(exc).__name__}: {exc}", t, pose_stamp=pose_stamp)
             return
         st = run.controller.status
         reason = "track"
@@ -438,11 +522,12 @@ class ControllerService:
                 reason = "ramp"
         right, left, _ = clamp_wheels(right, left, self.cfg.wheel_speed_limit)
         self.steps += 1
-        self.publish_cmd(right, left, p.stamp, reason, t)
+        self.publish_cmd(right, left, pose_stamp, reason, t)
         self.publish_status(
             t,
             t_run=t_run,
-            pose_stamp=p.stamp,
+            pose_stamp=pose_stamp,
+            pose=pose,
             reason=f"ramp ({ramp.why})" if reason == "ramp" and ramp is not None else "tracking",
             e1=st.e1,
             e2=st.e2,
@@ -466,6 +551,15 @@ class ControllerService:
             )
         )
 
+    def fresh_estimate(self, t: float) -> None:
+        """Start the estimator over from the first pose captured from ``t`` on (a run begins; the
+        robot may have been put somewhere else just before)."""
+        if self.estimator == "ekf":
+            self.est.reset()
+            self.accept_from = t
+            self.newest_valid_stamp = -math.inf
+        self.t_prev_step = math.nan
+
     def begin_ramp(self, why: str) -> None:
         self.ramp = Ramp(why) if self.cfg.ramp_s > 0.0 else None
 
@@ -486,6 +580,7 @@ class ControllerService:
         assert self.run is not None
         log.info("poses are back (%s, %.0f ms without a usable pose); resuming", self.deadman_cause, gap_s * 1000)
         self.run.controller.reset()  # the observer must not integrate over the gap
+        self.t_prev_step = math.nan
         self.state, self.deadman_cause, self.running_since = RUNNING, "", t
         self.begin_ramp("resume")
 
@@ -498,9 +593,20 @@ class ControllerService:
                 self.finish(t, end, 0.0)
         if self.state == RUNNING:
             since = max(self.newest_valid_stamp, self.running_since)
+            lost = self.newest_pose is not None and self.newest_pose.marker_lost and self.estimator == "ekf"
             if t - since > self.cfg.deadman_s:
-                self.enter_deadman("no pose", t)
+                self.enter_deadman("marker lost" if lost else "no pose", t)
                 self.next_idle = time.monotonic() + 1.0 / self.cfg.idle_hz
+            elif (
+                self.estimator == "ekf"
+                and not self.wheels_fresh()
+                and time.monotonic() - max(self.started, self.wheels_arrival) > WHEEL_STATE_MAX_AGE_S
+            ):
+                self.enter_deadman("no wheel feedback", t)
+                self.next_idle = time.monotonic() + 1.0 / self.cfg.idle_hz
+        elif self.state == DEADMAN and self.deadman_cause == "no wheel feedback":
+            if self.wheels_fresh() and self.pose_usable(t):
+                self.resume(t, 0.0)
         elif self.state == DEADMAN and self.deadman_cause == "marker lost":
             newest = self.newest_pose.stamp if self.newest_pose is not None else -math.inf
             if t - newest > self.cfg.deadman_s:
@@ -540,8 +646,11 @@ class ControllerService:
         dhat2: float = 0.0,
         saturated: bool = False,
         mode: str = "",
+        pose: CorePose | None = None,
     ) -> None:
         run = self.run
+        es = self.est.status
+        lat = statistics.median(self.latencies) if self.latencies else 0.0
         if reason is None:
             reason = self.deadman_text(t) if self.state == DEADMAN else self.reason
         newest = self.newest_pose.stamp if self.newest_pose is not None else None
@@ -563,6 +672,17 @@ class ControllerService:
                 dhat2=_f(dhat2),
                 saturated=bool(saturated),
                 mode=mode,
+                estimator=self.estimator,
+                x=_f(pose.x) if pose else 0.0,
+                y=_f(pose.y) if pose else 0.0,
+                theta=_f(pose.theta) if pose else 0.0,
+                pose_latency=_f(lat),
+                poses_rejected=es.rejected,
+                poses_too_old=es.too_old,
+                estimator_reinits=es.reinits,
+                slip_v=_f(es.slip_v),
+                slip_w=_f(es.slip_w),
+                slip_lat=_f(es.slip_lat),
             )
         )
         self.seq["status"] += 1
@@ -588,7 +708,9 @@ class ControllerService:
         except (TypeError, ValueError) as exc:
             return CommandReply(ok=False, error=f"trajectory {req.trajectory!r}: bad parameters: {exc}")
         try:
-            ctrl = make_controller(req.controller, self.cfg.robot, req.controller_params)
+            ctrl = make_controller(
+                req.controller, self.cfg.robot, self.tuning.gains_for(req.controller, req.controller_params)
+            )
         except ConfigError as exc:
             return CommandReply(ok=False, error=str(exc))
         except (TypeError, ValueError) as exc:
@@ -598,6 +720,7 @@ class ControllerService:
             return CommandReply(ok=False, error=f"duration_s must be zero (no end) or positive, got {duration!r}")
         t0 = self.clock()
         self.run = Run(traj, ctrl, t0, duration)
+        self.fresh_estimate(t0)
         self.state, self.reason, self.deadman_cause, self.running_since = RUNNING, "tracking", "", t0
         self.begin_ramp("start")
         log.info("started %s with %s, t0 = %.3f", traj.name, ctrl.name, t0)
@@ -698,7 +821,7 @@ class ControllerService:
                 return
             if data["state"] != RUNNING:
                 return
-            run = build_run(data, self.cfg.robot)
+            run = build_run(data, self.cfg.robot, self.tuning)
         except (ValueError, TypeError, KeyError) as exc:  # ConfigError is a ValueError
             log.warning("ignoring state file %s: %s", path, exc)
             return
@@ -713,6 +836,7 @@ class ControllerService:
         self.run = run
         self.state, self.reason, self.running_since = RUNNING, "tracking", t
         self.begin_ramp("restart")
+        self.t_prev_step = math.nan
         log.info(
             "controller: resuming %s with %s, t0 = %.3f (t_run = %.1f s)",
             run.trajectory.name,
@@ -792,6 +916,12 @@ def build_parser() -> argparse.ArgumentParser:
                 default=None,
                 help=f"{text} (default {'yes' if defaults.resume else 'no'}) {key}",
             )
+        elif kind == "choice":
+            g.add_argument(flag, dest=field, choices=ESTIMATORS, help=f"{text} {key}")
+        elif field == "tuned":
+            g.add_argument(
+                flag, dest=field, metavar="FILE", help=f"{text} (default the shipped {LIVE_TUNING.name}) {key}"
+            )
         elif kind == "path":
             g.add_argument(
                 flag,
@@ -812,6 +942,7 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError(f"--log-level must be DEBUG, INFO, WARNING or ERROR, got {a.log_level!r}")
     settings = zenoh_settings_from_args(a)
     cfg = config_from(a, load_config_file(a.config))
+    load_tuning(cfg.tuned, cfg.r, cfg.b)  # a bad tuning file fails here, before the service starts
 
     async def body(node: Node) -> None:
         await controller(node, cfg)

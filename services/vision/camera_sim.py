@@ -7,6 +7,10 @@ top plate with its ArUco marker at ``--marker-height``, optical blur, sensor noi
 ``--exposure``, motion blur. Publishes each frame on ``wmr/<robot>/camera/frame`` (see
 :mod:`services.vision.frames`), stamped at mid-exposure. ``wmr vision`` turns them into poses,
 so the simulated stack runs the same tracker as the real one.
+
+Rendering runs in a worker thread, one frame at a time, and always at the newest truth
+sample: frames that fall due while it is busy are dropped and counted, never queued, so on a
+loaded machine the frame rate drops but the latency stays bounded (as a real camera's does).
 """
 
 from __future__ import annotations
@@ -75,6 +79,9 @@ class CameraSim:
         self.period = 1.0 / a.rate
         self.history: deque[SimTruth] = deque(maxlen=64)
         self.next_capture = 0.0
+        self.due: SimTruth | None = None  #: the newest truth sample at which a frame is due
+        self.wake = asyncio.Event()
+        self.skipped = 0  #: frames that fell due while a render was still going
         self.seq = 0
         self.rendered = 0
         self.render_s = 0.0
@@ -110,35 +117,52 @@ class CameraSim:
         if self.next_capture == 0.0 or m.stamp - self.next_capture > MAX_BEHIND_S:
             self.next_capture = m.stamp
         if m.stamp >= self.next_capture - 0.002:
-            self.capture(m.stamp)
+            if self.due is not None:
+                self.skipped += 1  # the renderer is still busy: this frame is never taken
+            self.due = m
+            self.wake.set()
             self.next_capture += self.period
             if self.next_capture <= m.stamp:
                 self.next_capture = m.stamp + self.period
 
-    def capture(self, t_end: float) -> None:
-        """A frame whose exposure ends at ``t_end`` (a truth sample), stamped at mid-exposure."""
+    async def run(self) -> None:
+        """Render the frame that is due, at the newest truth sample, one at a time."""
+        while True:
+            await self.wake.wait()
+            self.wake.clear()
+            m, self.due = self.due, None
+            if m is None or not self.history:
+                continue
+            newest = self.history[-1]
+            if newest.stamp > m.stamp and newest.t_sim >= m.t_sim:
+                m = newest  # samples came in since it fell due: show the newest
+            poses = self.poses_for(m)
+            t0 = time.perf_counter()
+            img = await asyncio.to_thread(self.r.render, poses)
+            self.seq += 1
+            self.pub.put(encode_frame(img, m.stamp - self.a.exposure / 2, self.seq, self.a.encoding, "sim-camera"))
+            self.render_s += time.perf_counter() - t0
+            self.rendered += 1
+            self.log_stats()
+
+    def poses_for(self, m: SimTruth) -> list[tuple[float, float, float]]:
+        """The poses over the exposure that ends at truth sample ``m`` (the frame's content)."""
         e = self.a.exposure
-        tc = t_end - e / 2
         if e > 0:
             n = max(2, min(8, math.ceil(e / 0.004) + 1))
-            poses = [self.pose_at(t_end - e + e * i / (n - 1)) for i in range(n)]
-        else:
-            h = self.history[-1]
-            poses = [(h.x, h.y, h.theta)]
-        t0 = time.perf_counter()
-        img = self.r.render(poses)
-        self.seq += 1
-        self.pub.put(encode_frame(img, tc, self.seq, self.a.encoding, "sim-camera"))
-        self.render_s += time.perf_counter() - t0
-        self.rendered += 1
+            return [self.pose_at(m.stamp - e + e * i / (n - 1)) for i in range(n)]
+        return [(m.x, m.y, m.theta)]
+
+    def log_stats(self) -> None:
         now = time.monotonic()
         if now - self.stats_at >= 10.0:
             log.info(
-                "%.1f frames/s, %.1f ms per frame (render + publish)",
+                "%.1f frames/s, %.1f ms per frame (render + publish), %d frames skipped while busy",
                 self.rendered / (now - self.stats_at),
                 1000 * self.render_s / max(self.rendered, 1),
+                self.skipped,
             )
-            self.stats_at, self.rendered, self.render_s = now, 0, 0.0
+            self.stats_at, self.rendered, self.render_s, self.skipped = now, 0, 0.0, 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -178,6 +202,6 @@ def main(argv: list[str] | None = None) -> int:
             a.exposure,
             frame_key(node.robot),
         )
-        await asyncio.Event().wait()
+        await sim.run()
 
     return run_service("camera-sim", a.robot, settings, body, a.log_level)
