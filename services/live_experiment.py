@@ -166,6 +166,19 @@ def rows_from_wire(rs: Resolved, got: dict[str, list[Any]], t0: float) -> np.nda
     return np.array(rows, dtype=float).reshape(-1, len(COLUMNS))
 
 
+def camera_figures(statuses: list[Any], t0: float) -> dict[str, Any]:
+    """What the controller measured of the camera during the run: the median latency (arrival
+    minus capture) and the estimator's gate refusals and re-initialisations."""
+    run = [s for s in statuses if s.state == "running" and s.stamp >= t0]
+    lat = sorted(s.pose_latency for s in run if s.pose_latency > 0)
+    return {
+        "estimator": run[-1].estimator if run else "",
+        "pose_latency_s": lat[len(lat) // 2] if lat else None,
+        "poses_rejected": max((s.poses_rejected for s in run), default=0),
+        "estimator_reinits": max((s.estimator_reinits for s in run), default=0),
+    }
+
+
 def _at(items: list[Any], stamps: list[float], t: float) -> Any:
     """The newest item stamped at or before ``t`` (or the first one), None if there are none."""
     if not items:
@@ -324,9 +337,15 @@ def live_run(
                 file=sys.stderr,
             )
         config = {**rs.to_dict(), "live": {"robot": robot, "connect": connect, "simulated": simulated, "t0": t0}}
-        rate = metrics["pose_rate_hz"]
+        metrics.update(camera_figures(got["controller/status"], t0))
+        rate = metrics["steps"] / max(metrics["sim_time_s"], 1e-9)
         if abs(rate - cfg.control_hz) > 0.1 * cfg.control_hz:
-            print(f"note: poses came at {rate:.1f} Hz, not the configured {cfg.control_hz:g} Hz", file=sys.stderr)
+            print(
+                f"note: the controller stepped at {rate:.1f} Hz, not the configured {cfg.control_hz:g} Hz "
+                f"(poses came at {metrics['pose_rate_hz']:.1f} Hz; with its estimator the controller steps "
+                "once per wheel state, without it once per pose)",
+                file=sys.stderr,
+            )
         write_run_files(tmp, config, run, metrics, cfg.settle_s, default_title(cfg, live=True) if report else None)
     return metrics
 

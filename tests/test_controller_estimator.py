@@ -194,11 +194,11 @@ async def test_outliers_are_gated_and_lost_frames_ridden_through(
         t_faults = time.time()
         bot.outlier = True  # one pose 10 cm off
         await asyncio.sleep(0.5)
-        bot.lose = 5  # 170 ms without the marker: under the 0.5 s deadman
+        bot.lose = 5  # 170 ms without the marker: well under the deadman
         await asyncio.sleep(1.5)
         t_gone = time.time()
-        bot.lose = 30  # a second without it: the deadman zeroes the wheels
-        await asyncio.sleep(2.5)
+        bot.lose = 60  # two seconds without it: the deadman zeroes the wheels
+        await asyncio.sleep(3.5)
         t_back = time.time()
         await asyncio.sleep(2.0)
         await bot.stop()
@@ -209,7 +209,8 @@ async def test_outliers_are_gated_and_lost_frames_ridden_through(
     assert after[0].poses_rejected == 1 and after[0].estimator_reinits == 1
     gone = [(a, c) for a, c in bot.cmds if t_gone < a < t_back]
     first_zero = next(a for a, c in gone if c.reason == "deadman")
-    assert cfg.deadman_s - 0.05 <= first_zero - t_gone <= cfg.deadman_s + 0.1 + 0.3
+    deadman = 1.0  # the default with the estimator
+    assert deadman - 0.05 <= first_zero - t_gone <= deadman + 0.1 + 0.3
     dead = [s for s in bot.status if s.state == "deadman"]
     assert dead and all(s.reason == "marker lost" for s in dead)
     back = [c for a, c in bot.cmds if a > t_back]

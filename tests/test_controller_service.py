@@ -708,8 +708,8 @@ def test_config_defaults_and_precedence(monkeypatch: pytest.MonkeyPatch, tmp_pat
         monkeypatch.delenv(f"WMR_CONTROLLER_{field.upper()}", raising=False)
     monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path))
     c = config_from(ns(), {})
-    # The estimator rides through lost frames on the wheels: half a second without a camera pose.
-    assert (c.deadman_s, c.idle_hz, c.ramp_s, c.resume) == (0.5, 10.0, 0.5, True)
+    # None: 1 s with the estimator (it rides through lost frames on the wheels), 0.2 s without.
+    assert (c.deadman_s, c.idle_hz, c.ramp_s, c.resume) == (None, 10.0, 0.5, True)
     assert (c.r, c.b, c.wheel_speed_limit) == (0.06, 0.155, 10.0)
     assert (c.tuned, c.estimator) == (LIVE_TUNING, "")
     c = config_from(build_parser().parse_args(["--robot", "r1", "--tuned", "", "--estimator", "none"]), {})
@@ -778,7 +778,8 @@ def test_help_lists_every_flag_and_default(capsys: pytest.CaptureFixture[str]) -
     assert out.startswith("usage: wmr controller")
     for flag in ("--robot", "--connect", "--config", "--log-level", *(f for _, f, _ in CONFIG_FIELDS.values())):
         assert flag in out, flag
-    for default in ("live_camera.toml", "(default 10.0)", "(default 0.5)", "(default 0.06)", "(default 0.155)",
+    for default in ("live_camera.toml", "(default 1 with the estimator, 0.2 without)",
+                    "(default 10.0)", "(default 0.5)", "(default 0.06)", "(default 0.155)",
                     "XDG_STATE_HOME", "(default sim)", "(default INFO)", "--no-resume"):  # fmt: skip
         assert default in out, default
 

@@ -209,6 +209,15 @@ def format_metrics(m: dict[str, Any]) -> str:
             f"speed            {m['real_time_factor']:.0f}x real time ({m['wall_time_s']:.2f} s wall)",
             f"finite           {'yes' if m['finite'] else 'NO - the run diverged'}",
         ]
+        + (
+            [
+                f"camera           {m['pose_rate_hz']:.1f} poses/s, latency {num('pose_latency_s', '.3f', 's')} "
+                f"(median, as the controller measured it); {m.get('poses_rejected', 0)} refused by the "
+                f"estimator's gate, {m.get('estimator_reinits', 0)} re-initialisation(s)"
+            ]
+            if "pose_rate_hz" in m
+            else []
+        )
     )
 
 

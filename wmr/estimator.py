@@ -57,7 +57,7 @@ class EstimatorParams:
     pose_walk_m: float = 0.0005  #: unmodelled motion (wheel radius, track errors), m per sqrt(s)
     gate_p: float = 0.9999  #: chi-square gate probability, one of 0.99, 0.999, 0.9999
     history_s: float = 0.5  #: how far back a late pose can still correct the state, s
-    lost_after_s: float = 0.5  #: no accepted pose for this long: the marker is lost
+    lost_after_s: float = 1.0  #: no accepted pose for this long: the marker is lost (= the live deadman)
     reinit_after_s: float = 0.3  #: poses rejected in a row for this long: re-initialise
     smooth_s: float = 0.03  #: time constant over which a correction reaches the output, s (0: at once)
     r: float = 0.06  #: wheel radius the filter assumes, m

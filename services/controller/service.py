@@ -13,7 +13,8 @@ what a live loop needs and the offline simulation does not:
   capture time, ``t_run = pose.stamp - t0``. ``t0`` is the wall-clock time of the start reply;
 - the observer is told the wheel speeds measured over each step's interval, so the inner loop's
   lag and the camera's latency are not read as disturbance;
-- a deadman: no accepted camera pose captured in the last ``deadman_s`` (or no wheel state for
+- a deadman: no accepted camera pose captured in the last ``deadman_s`` (1 s with the estimator,
+  0.2 s without; or no wheel state for
   0.5 s with the estimator) gives a zero command; when poses return the law is reset, so its
   observer never integrates over the gap. With ``estimator = "none"`` a ``marker_lost`` pose
   zeroes the command at once; the estimator rides through lost frames on the wheels;
@@ -78,6 +79,8 @@ from wmr.types import WheelCommand as WheelCommandCore
 log = logging.getLogger("wmr.controller")
 
 ENV_PREFIX = "WMR_CONTROLLER_"
+DEADMAN_EKF_S = 1.0  #: default deadman with the estimator, s
+DEADMAN_POSE_S = 0.2  #: default deadman without it (the law acts on the newest pose as it came), s
 DEADMAN_CHECK_HZ = 50.0  #: how often the deadman looks at the newest pose's age
 MAX_POSE_AHEAD_S = 1.0  #: a pose stamped further in the future than this is rejected (clock skew)
 WHEEL_STATE_MAX_AGE_S = 0.5  #: older wheel states count as "no measurement" (ramp from 0)
@@ -100,7 +103,9 @@ def default_state_file(robot: str) -> Path:
 class ControllerConfig:
     """Settings of the controller service. From a TOML file, then env, then flags."""
 
-    deadman_s: float = 0.5  #: no accepted pose captured for this long while running -> zero command, s
+    #: no accepted pose captured for this long while running -> zero command, s. None: 1 s with
+    #: the estimator (it carries the pose on the wheels between camera poses), 0.2 s without
+    deadman_s: float | None = None
     idle_hz: float = 10.0  #: rate of zero commands and status while not running, Hz
     ramp_s: float = 0.5  #: bumpless-transfer ramp from the measured wheel speeds, s (0: none)
     state_file: Path | None = None  #: where the run is persisted (None: not persisted)
@@ -114,7 +119,8 @@ class ControllerConfig:
     def __post_init__(self) -> None:
         if self.estimator and self.estimator not in ESTIMATORS:
             raise ConfigError(f"estimator must be one of {', '.join(ESTIMATORS)}, got {self.estimator!r}")
-        require_positive("deadman_s", self.deadman_s)
+        if self.deadman_s is not None:
+            require_positive("deadman_s", self.deadman_s)
         require_positive("idle_hz", self.idle_hz)
         require_non_negative("ramp_s", self.ramp_s)
         RobotParams(r=self.r, b=self.b, wheel_speed_limit=self.wheel_speed_limit)  # validates them
@@ -127,7 +133,12 @@ class ControllerConfig:
 
 #: field -> (kind, command-line flag, help)
 CONFIG_FIELDS: dict[str, tuple[str, str, str]] = {
-    "deadman_s": ("positive", "--deadman-s", "zero command when no valid pose came for this long, s"),
+    "deadman_s": (
+        "positive",
+        "--deadman-s",
+        f"zero command when no usable pose was captured for this long, s (default {DEADMAN_EKF_S:g} with the "
+        f"estimator, {DEADMAN_POSE_S:g} without)",
+    ),
     "idle_hz": ("positive", "--idle-hz", "rate of zero commands and status while not running, Hz"),
     "ramp_s": ("non-negative", "--ramp-s", "bumpless ramp from the measured wheel speeds, s (0 = off)"),
     "state_file": ("path", "--state-file", "file the run is persisted to (empty = do not persist)"),
@@ -325,6 +336,7 @@ class ControllerService:
         self.estimator = cfg.estimator or self.tuning.estimator or "ekf"
         est_params = self.tuning.estimator_params if self.estimator == "ekf" else {}
         self.est = make_estimator(self.estimator, est_params, cfg.r, cfg.b)
+        self.deadman_s = cfg.deadman_s or (DEADMAN_EKF_S if self.estimator == "ekf" else DEADMAN_POSE_S)
         self.latencies: deque[float] = deque(maxlen=60)  #: arrival - capture of the last camera poses
         self.t_prev_step = math.nan  #: the time the previous step was for (its wheels start there)
         self.accept_from = -math.inf  #: camera poses captured before this are ignored (estimator)
@@ -402,7 +414,7 @@ class ControllerService:
 
     def pose_usable(self, t: float) -> bool:
         """Whether an accepted camera pose was captured within deadman_s of ``t``."""
-        return t - self.newest_valid_stamp <= self.cfg.deadman_s
+        return t - self.newest_valid_stamp <= self.deadman_s
 
     def wheels_fresh(self) -> bool:
         """Whether a wheel state arrived in the last WHEEL_STATE_MAX_AGE_S."""
@@ -437,14 +449,14 @@ class ControllerService:
         if not p.marker_lost:
             self.est.camera(p.stamp, CorePose(p.x, p.y, p.theta), t)
             self.latencies.append(age)
-        if not p.marker_lost and age <= self.cfg.deadman_s:
+        if not p.marker_lost and age <= self.deadman_s:
             self.newest_valid_stamp = p.stamp
         if self.run is None or self.state not in (RUNNING, DEADMAN):
             return
         if p.marker_lost:
             self.enter_deadman("marker lost", t, pose_stamp=p.stamp)
             return
-        if age > self.cfg.deadman_s:
+        if age > self.deadman_s:
             return  # too old to act on; the deadman timer sees that no fresh pose comes
         if self.state == DEADMAN:
             self.resume(t, p.stamp - max(prev_valid, self.running_since))
@@ -594,7 +606,7 @@ class ControllerService:
         if self.state == RUNNING:
             since = max(self.newest_valid_stamp, self.running_since)
             lost = self.newest_pose is not None and self.newest_pose.marker_lost and self.estimator == "ekf"
-            if t - since > self.cfg.deadman_s:
+            if t - since > self.deadman_s:
                 self.enter_deadman("marker lost" if lost else "no pose", t)
                 self.next_idle = time.monotonic() + 1.0 / self.cfg.idle_hz
             elif (
@@ -609,7 +621,7 @@ class ControllerService:
                 self.resume(t, 0.0)
         elif self.state == DEADMAN and self.deadman_cause == "marker lost":
             newest = self.newest_pose.stamp if self.newest_pose is not None else -math.inf
-            if t - newest > self.cfg.deadman_s:
+            if t - newest > self.deadman_s:
                 self.deadman_cause = "no pose"
         if self.state != RUNNING:
             mono = time.monotonic()
@@ -931,7 +943,9 @@ def build_parser() -> argparse.ArgumentParser:
                 f"$XDG_STATE_HOME defaulting to ~/.local/state) {key}",
             )
         else:
-            g.add_argument(flag, dest=field, metavar="X", help=f"{text} (default {getattr(defaults, field)}) {key}")
+            default = getattr(defaults, field)
+            shown = "" if default is None else f" (default {default})"
+            g.add_argument(flag, dest=field, metavar="X", help=f"{text}{shown} {key}")
     return p
 
 
