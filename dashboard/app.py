@@ -76,6 +76,7 @@ from wmr.messages import (
 )
 from wmr.params import RobotParams
 from wmr.trajectories import TRAJECTORIES, Waypoints, make_trajectory
+from wmr.tune import Tuning, load_tuning
 
 log = logging.getLogger("wmr.dashboard")
 
@@ -97,14 +98,16 @@ TRAJ_PARAMS: dict[str, dict[str, float]] = {
 }
 
 
-def gain_fields(controller: str) -> dict[str, float]:
-    """The numeric gains of ``controller`` and their defaults (robot geometry left out)."""
+def gain_fields(controller: str, tuning: Tuning | None = None) -> dict[str, float]:
+    """The numeric gains of ``controller`` and their defaults (robot geometry left out): the
+    law's own, or the tuning's where it has gains for this law."""
     params_cls, _, variant, _ = CONTROLLERS[controller]
+    tuned = tuning.gains_for(controller, {}) if tuning is not None else {}
     out = {}
     for f in dataclasses.fields(params_cls):
         if f.name in ROBOT_FIELDS or f.name in variant or not isinstance(f.default, (int, float)):
             continue
-        out[f.name] = float(f.default)
+        out[f.name] = float(tuned.get(f.name, f.default))
     return out
 
 
@@ -130,6 +133,7 @@ class Dashboard:
         self.cfg = cfg
         self.robot = robot or RobotParams()
         self.state = DashboardState(self.robot)
+        self.tuning = load_tuning(cfg.tuned, self.robot.r, self.robot.b)
         self.wake = asyncio.Event()  #: set to push the status boxes now, between frames
         self._tasks: set[asyncio.Future[Any]] = set()
         self.on_reply: Callable[[str, CommandReply, Any], None] = lambda cmd, reply, client: None
@@ -484,7 +488,9 @@ class Ui:
             for name in CONTROLLERS:
                 folder = gui.add_folder(f"{name} gains", visible=name == "dob")
                 with folder:
-                    self.gain_inputs[name] = {k: gui.add_number(k, v, step=0.001) for k, v in gain_fields(name).items()}
+                    self.gain_inputs[name] = {
+                        k: gui.add_number(k, v, step=0.001) for k, v in gain_fields(name, dash.tuning).items()
+                    }
                 self.gain_folders[name] = folder
             self.gains_btn = gui.add_button("Apply gains to the running law", icon=viser.Icon.ADJUSTMENTS)
         with tabs.add_tab("Load test", viser.Icon.WEIGHT):
@@ -568,8 +574,17 @@ class Ui:
                 ),
             ),
             "timing": (
-                "pose rate (Hz) and latency (ms)",
+                "camera: pose rate (Hz) and latency (ms)",
                 (_series("pose rate", "#2f9e44"), _series("latency", "#ae3ec9")),
+            ),
+            "slip": (
+                "slip: estimated and true (m/s)",
+                (
+                    _series("speed", "#1c7ed6"),
+                    _series("lateral", "#f76707"),
+                    _series("speed true", "#1c7ed6", [4, 4]),
+                    _series("lateral true", "#f76707", [4, 4]),
+                ),
             ),
         }
         out = {}
@@ -819,18 +834,30 @@ class Ui:
                     f"{html.escape(r.error)}</div>"
                 )
         pose_rate = s.current_pose_rate(now)
+        est = st.estimator if st is not None else ""
+        lat_ms = 1000.0 * st.pose_latency if st is not None else 0.0
+        refused = st.poses_rejected if st is not None else 0
+        reinits = st.estimator_reinits if st is not None else 0
+        sensing = (
+            f"camera latency {lat_ms:.0f} ms, estimator {html.escape(est)}: {refused} pose(s) refused by its gate, "
+            f"{reinits} re-init(s), slip {st.slip_v * 1000:+.1f} mm/s, {st.slip_w:+.3f} rad/s"
+            if st is not None and est == "ekf"
+            else f"camera latency {lat_ms:.0f} ms, no estimator"
+        )
         return (
             f'<div id="wmr-status" data-state="{html.escape(state)}" data-x="{_num(x, ".4f")}" '
             f'data-y="{_num(y, ".4f")}" data-theta="{_num(th, ".4f")}" data-t-run="{t_run:.2f}" '
             f'data-cmd-right="{cr:.4f}" data-cmd-left="{cl:.4f}" data-cmd-reason="{html.escape(creason)}" '
             f'data-e-mm="{_mm(e)}" data-reply-ok="{rok}" data-reply-cmd="{html.escape(rcmd)}" '
             f'data-reply-error="{html.escape(rerr)}" data-run-t0="{run.t0 if run else 0:.3f}" '
+            f'data-latency-ms="{lat_ms:.1f}" data-estimator="{html.escape(est)}" data-rejected="{refused}" '
             f'data-frame="{self.frame}" style="font-size:13px;line-height:1.45">'
             f'<span style="background:{colour};color:#fff;padding:2px 8px;border-radius:10px;font-weight:600">'
             f'{html.escape(state.upper())}</span> <span style="color:#495057">{reason}</span><br>'
             f"{what}, t<sub>run</sub> {t_run:.1f} s, |e| {_mm(e)} mm<br>"
             f"pose x {_num(x)} y {_num(y)} m, θ {_num(th, '.2f')} rad, {pose_rate:.0f} Hz<br>"
-            f"wheels cmd R {cr:+.2f} L {cl:+.2f} rad/s ({html.escape(creason)})"
+            f"wheels cmd R {cr:+.2f} L {cl:+.2f} rad/s ({html.escape(creason)})<br>"
+            f'<span style="color:#495057;font-size:12px">{sensing}</span>'
             f"{reply_html}</div>"
         )
 
@@ -973,6 +1000,7 @@ def main(argv: list[str] | None = None) -> int:
     if not isinstance(logging.getLevelName(str(a.log_level).upper()), int):
         raise ConfigError(f"--log-level must be DEBUG, INFO, WARNING or ERROR, got {a.log_level!r}")
     cfg = config_from(a, load_config_file(a.config))
+    load_tuning(cfg.tuned)  # a bad tuning file fails here, before the service starts
     settings = zenoh_settings_from_args(a)
 
     async def body(node: Node) -> None:

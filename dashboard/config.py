@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from wmr.errors import ConfigError
+from wmr.tune import LIVE_TUNING
 
 ENV_PREFIX = "WMR_DASHBOARD_"
 CONFIG_ENV = "WMR_DASHBOARD_CONFIG"  #: the --config file when the flag is not given
@@ -32,6 +33,7 @@ class DashboardConfig:
     chart_points: int = 240  #: points per chart series (the data are resampled to this)
     trail_s: float = 20.0  #: length of the robot's trail in the scene, s
     runs_dir: Path = Path("runs/dashboard")  #: where load tests write their folders
+    tuned: Path | None = LIVE_TUNING  #: a ``wmr tune`` file whose gains fill the gain fields (None: defaults)
 
     def __post_init__(self) -> None:
         if not self.host:
@@ -74,6 +76,7 @@ OPTIONS: dict[str, tuple[str, type, str, str]] = {
     "window": ("window_s", float, "S", "initial chart window, s"),
     "chart_points": ("chart_points", int, "N", "points per chart series"),
     "runs_dir": ("runs_dir", Path, "DIR", "folder for load-test results"),
+    "tuned": ("tuned", Path, "FILE", "`wmr tune` file whose gains fill the gain fields (empty: the laws' defaults)"),
 }
 
 
@@ -88,6 +91,8 @@ def flag(option: str) -> str:
 def _coerce(option: str, raw: Any, source: str) -> Any:
     _, kind, _, _ = OPTIONS[option]
     where = f"{option} ({source})"
+    if option == "tuned" and isinstance(raw, str) and not raw.strip():
+        return None  # no tuning: the laws' own defaults
     if kind is str or kind is Path:
         if not isinstance(raw, str) or not raw.strip():
             raise ConfigError(f"{where} must be a non-empty string, got {raw!r}")

@@ -258,14 +258,16 @@ class DashboardState:
         self.robot = robot or RobotParams()
         self.history_s = history_s
         n30, n100 = int(history_s * 40), int(history_s * 110)  # room for a camera and the 100 Hz keys
-        self.status = Ring(n30, 6)  #: t, e1, e2, dhat1, dhat2, pose_age
+        #: t, e1, e2, dhat1, dhat2, pose_age, estimated slip: speed, lateral (m/s), yaw (rad/s)
+        self.status = Ring(n100, 9)
         self.poses = Ring(n30, 4)  #: t, x, y, theta
         self.pose_rate = Ring(n30, 2)  #: t, rate Hz
         self.cmds = Ring(n30 * 2, 3)  #: t, right, left
-        self.latency = Ring(n30, 2)  #: t, pose age at command time, ms
+        self.latency = Ring(n100, 2)  #: t, camera latency the controller measured (arrival - capture), ms
         self.wheels = Ring(n100, 3)  #: t, right, left (measured)
         self.truth = Ring(n100, 4)  #: t, x, y, theta
         self.d_true = Ring(n100, 3)  #: t, d1, d2 (eq 8 at the true error)
+        self.slip_true = Ring(n100, 4)  #: t, true slip: speed, lateral (m/s), yaw (rad/s)
         self.latest_status: ControllerStatus | None = None
         self.latest_pose: Pose | None = None
         self.latest_truth: SimTruth | None = None
@@ -299,6 +301,8 @@ class DashboardState:
         self.messages += 1
         self.latest_truth = tr
         self.truth.append(tr.stamp, tr.x, tr.y, tr.theta)
+        gd_r, gd_l = tr.gamma_dot_right, tr.gamma_dot_left
+        self.slip_true.append(tr.stamp, (gd_r + gd_l) / 2.0, tr.eta_dot, (gd_r - gd_l) / (2.0 * self.robot.b))
         run = self.run
         if run is not None and run.traj is not None and self._running():
             ref = run.traj.sample(tr.stamp - run.t0)
@@ -310,7 +314,9 @@ class DashboardState:
         self.messages += 1
         prev = self.latest_status
         self.latest_status = st
-        self.status.append(st.stamp, st.e1, st.e2, st.dhat1, st.dhat2, st.pose_age)
+        self.status.append(st.stamp, st.e1, st.e2, st.dhat1, st.dhat2, st.pose_age, st.slip_v, st.slip_lat, st.slip_w)
+        if st.pose_latency > 0.0:
+            self.latency.append(st.stamp, 1000.0 * st.pose_latency)
         if st.state == "running" and st.pose_stamp > 0:
             t0 = st.pose_stamp - st.t_run
             run = self.run
@@ -330,8 +336,6 @@ class DashboardState:
         self.messages += 1
         self.latest_cmd = c
         self.cmds.append(c.stamp, c.right, c.left)
-        if c.pose_stamp > 0:
-            self.latency.append(c.stamp, 1000.0 * (c.stamp - c.pose_stamp))
 
     def on_wheels(self, ws: WheelState) -> None:
         self.messages += 1
@@ -429,7 +433,8 @@ class DashboardState:
         grid = time_grid(now, window_s, points)
         x = grid - now
         gap = max(0.5, 2.5 * window_s / points)
-        e1, e2, dh1, dh2, _age = resample(self.status.since(grid[0] - gap), grid, gap)
+        e1, e2, dh1, dh2, _age, sv, sl, _sw = resample(self.status.since(grid[0] - gap), grid, gap)
+        tv, tl, _tw = resample(self.slip_true.since(grid[0] - gap), grid, gap)
         d1, d2 = resample(self.d_true.since(grid[0] - gap), grid, gap)
         cr, cl = resample(self.cmds.since(grid[0] - gap), grid, gap)
         wr, wl = resample(self.wheels.since(grid[0] - gap), grid, gap)
@@ -440,6 +445,7 @@ class DashboardState:
             "disturbance": tidy(x, (dh1, dh2, d1, d2)),
             "wheels": tidy(x, (cr, cl, wr, wl)),
             "timing": tidy(x, (rate, lat)),
+            "slip": tidy(x, (sv, sl, tv, tl)),
         }
 
     def trail(self, now: float, seconds: float, points: int) -> np.ndarray:

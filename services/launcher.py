@@ -85,6 +85,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--log-dir", default="runs/logs", help="folder for each service's log (default runs/logs)")
     p.add_argument("--config-dir", help="folder with <service>.toml config files passed to each service")
+    p.add_argument(
+        "--tuned",
+        metavar="FILE",
+        help="`wmr tune` file for the controller and the dashboard: gains and estimator settings "
+        "(default: the shipped tuning for the simulated camera; empty: the core's defaults)",
+    )
     p.add_argument("--no-status", action="store_true", help="do not draw the status lines")
     p.add_argument("--max-backoff", type=float, default=30.0, help="longest wait before a restart, s")
     return p
@@ -109,6 +115,10 @@ class Supervisor:
         log_dir = Path(args.log_dir)
         log_dir.mkdir(parents=True, exist_ok=True)
         names = [s.strip() for s in args.services.split(",") if s.strip()]
+        if args.tuned:
+            from wmr.tune import load_tuning
+
+            load_tuning(Path(args.tuned))  # a bad file is an error now, not a crash loop of two services
         self.children: dict[str, Child] = {}
         self.dashboard_url = ""  #: where the dashboard serves (from its config file and env), if it runs
         serial = "simulator" in names and "motor_bridge" in names
@@ -124,6 +134,8 @@ class Supervisor:
                 argv += ["--pose-hz", "0"]  # poses come from camera-sim's frames through vision
             elif name == "vision":
                 argv += ["--source", f"zenoh:{keys.PREFIX}/{self.robot}/camera/frame"]
+            if name in ("controller", "dashboard") and args.tuned is not None:
+                argv += ["--tuned", args.tuned]
             config = Path(args.config_dir) / f"{name}.toml" if args.config_dir else None
             if config is not None and config.exists():
                 argv += ["--config", str(config)]

@@ -101,9 +101,13 @@ def test_rates() -> None:
     assert s.current_pose_rate(t0 + 89 / 30.0 + 1e-6) == pytest.approx(30.0, abs=1.0)
     last = s.pose_rate.last()
     assert last is not None and last[1] == pytest.approx(30.0, rel=1e-6)
-    s.on_cmd(WheelCommand(stamp=t0 + 3.02, right=1.0, left=1.0, pose_stamp=t0 + 3.0))
+    # The latency is the camera's, as the controller measured it from the stamps: with its
+    # estimator a command answers no pose (it is for the instant it was made).
+    s.on_cmd(WheelCommand(stamp=t0 + 3.02, right=1.0, left=1.0, pose_stamp=t0 + 3.02))
+    assert s.latency.last() is None
+    s.on_status(ControllerStatus(stamp=t0 + 3.02, state="running", estimator="ekf", pose_latency=0.066))
     lat = s.latency.last()
-    assert lat is not None and lat[1] == pytest.approx(20.0)
+    assert lat is not None and lat[1] == pytest.approx(66.0)
 
 
 def test_loop_stats_match_compute_metrics_per_loop() -> None:
@@ -154,13 +158,15 @@ def test_charts_share_one_time_axis() -> None:
     now = 3_000_000.0
     for k in range(300):
         t = now - 10 + k / 30
-        s.on_status(ControllerStatus(stamp=t, state="running", e1=0.001 * k, e2=-0.001))
+        s.on_status(ControllerStatus(stamp=t, state="running", e1=0.001 * k, e2=-0.001, slip_v=-0.002, slip_lat=0.001))
+        s.on_truth(SimTruth(stamp=t, t_sim=t - now + 10, x=0.0, y=0.0, theta=0.0, right=1.0, left=1.0,
+                            gamma_dot_right=-0.004, gamma_dot_left=-0.002, eta_dot=0.001))  # fmt: skip
         s.on_cmd(WheelCommand(stamp=t, right=1.0, left=2.0, pose_stamp=t - 0.01))
         s.on_pose(Pose(stamp=t - 0.01, x=0.01 * k))
     for k in range(1000):
         s.on_wheels(WheelState(stamp=now - 10 + k / 100, right=1.0, left=2.0))
     charts = s.charts(now, 20.0, 200)
-    assert set(charts) == {"error", "disturbance", "wheels", "timing"}
+    assert set(charts) == {"error", "disturbance", "wheels", "timing", "slip"}
     for data in charts.values():
         assert len({a.size for a in data}) == 1 and data[0].size <= 200
         assert all(np.isfinite(a[0]) for a in data)
@@ -168,6 +174,9 @@ def test_charts_share_one_time_axis() -> None:
     x, e1, _ = charts["error"]
     assert x[0] >= -10.6  # the 10 s with no data before are left out (0.5 s of slack at the edge)
     assert np.nanmax(e1) == pytest.approx(299.0, abs=5.0)  # mm
+    _, v_est, lat_est, v_true, lat_true = charts["slip"]
+    assert np.nanmax(v_est) == pytest.approx(-0.002) and np.nanmax(lat_est) == pytest.approx(0.001)
+    assert np.nanmax(v_true) == pytest.approx(-0.003) and np.nanmax(lat_true) == pytest.approx(0.001)
     trail = s.trail(now, 5.0, 50)
     assert trail.shape == (50, 2) and trail[-1, 0] == pytest.approx(2.99)
 
