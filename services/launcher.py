@@ -115,7 +115,7 @@ class Supervisor:
         log_dir = Path(args.log_dir)
         log_dir.mkdir(parents=True, exist_ok=True)
         names = [s.strip() for s in args.services.split(",") if s.strip()]
-        if args.tuned:
+        if getattr(args, "tuned", None):
             from wmr.tune import load_tuning
 
             load_tuning(Path(args.tuned))  # a bad file is an error now, not a crash loop of two services
@@ -134,7 +134,7 @@ class Supervisor:
                 argv += ["--pose-hz", "0"]  # poses come from camera-sim's frames through vision
             elif name == "vision":
                 argv += ["--source", f"zenoh:{keys.PREFIX}/{self.robot}/camera/frame"]
-            if name in ("controller", "dashboard") and args.tuned is not None:
+            if name in ("controller", "dashboard") and getattr(args, "tuned", None) is not None:
                 argv += ["--tuned", args.tuned]
             config = Path(args.config_dir) / f"{name}.toml" if args.config_dir else None
             if config is not None and config.exists():
