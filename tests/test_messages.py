@@ -23,6 +23,7 @@ SAMPLES: dict[type[m.Message], m.Message] = {
     m.WheelState: m.WheelState(stamp=1.7e9, right=1.9, left=1.4, angle_right=12.0, setpoint_right=2.0),
     m.Reference: m.Reference(stamp=1.7e9, t_run=3.0, x=1.0, y=0.0, vx=0.0, vy=0.1, trajectory="circle"),
     m.ControllerStatus: m.ControllerStatus(stamp=1.7e9, state="running", e1=0.01, e2=-0.002, dhat1=0.02),
+    m.CameraStats: m.CameraStats(stamp=1.7e9, poses=150, rate_hz=30.0, latency=0.034, static=True, noise_m=2e-4),
     m.SimTruth: m.SimTruth(stamp=1.7e9, t_sim=3.0, x=1.0, y=0.1, theta=0.2, right=1.0, left=1.1),
     m.BridgeHealth: m.BridgeHealth(stamp=1.7e9, port="/dev/ttyACM0", state="connected", rtt_ms=0.4, reconnects=1),
     m.UnplugSerial: m.UnplugSerial(seconds=1.0),

@@ -9,7 +9,7 @@ import pytest
 
 from wmr.errors import ConfigError
 from wmr.metrics import compute_metrics
-from wmr.sensing import TICKS_PER_REV, CameraModel, camera_frames, encoder_speeds
+from wmr.sensing import TICKS_PER_REV, CameraModel, PoseSpread, camera_frames, encoder_speeds
 from wmr.sim import ExperimentConfig, simulate
 
 LIMIT = 10.0
@@ -117,3 +117,28 @@ def test_the_consistent_observer_survives_a_frame_of_latency_without_an_estimato
         LIMIT,
     )
     assert old["max_cmd_step_rad_s"] > 5.0  # what it was: the commands fed back as "disturbance"
+
+
+def test_pose_spread_measures_a_static_markers_noise_and_the_latency() -> None:
+    rng = np.random.default_rng(3)
+    sp = PoseSpread(window_s=5.0)
+    for k in range(300):  # 10 s at 30 Hz, 40 ms late, 0.3 mm / 0.002 rad of noise, heading near +-pi
+        t = 1000.0 + k / 30
+        nx, ny, nt = rng.normal(0.0, [0.0003, 0.0003, 0.002])
+        sp.add(t, t + 0.04 + 0.01 * (k % 2), 0.5 + nx, -0.2 + ny, math.pi - 0.001 + nt)
+    s = sp.spread(1000.0 + 299 / 30)
+    assert s.static and s.poses in (150, 151)  # the window's edge counts
+    assert s.rate_hz == pytest.approx(30.0, rel=1e-6)
+    assert s.noise_m == pytest.approx(0.0003, rel=0.15) and s.noise_rad == pytest.approx(0.002, rel=0.15)
+    assert 0.04 - 1e-9 <= s.latency_s <= 0.05 + 1e-9 and s.latency_p95_s == pytest.approx(0.05)
+
+
+def test_pose_spread_of_a_moving_marker_claims_no_noise() -> None:
+    sp = PoseSpread(window_s=2.0)
+    for k in range(90):
+        t = k / 30
+        sp.add(t, t + 0.03, 0.01 * t, 0.0, 0.0)  # 1 cm/s: too slow to see, too fast to call noise
+    s = sp.spread(89 / 30)
+    assert not s.static and math.isnan(s.noise_m) and s.latency_s == pytest.approx(0.03)
+    sp.add(math.nan, 0.0, 0.0, 0.0, 0.0)  # ignored
+    assert PoseSpread().spread(0.0).poses == 0

@@ -40,6 +40,8 @@ KEYS: tuple[KeySpec, ...] = (
             m.ControllerStatus, "e, e1 used, d_hat, state and why; the pose used, camera latency, gate, slip"),
     KeySpec("reference", "pub", "controller", "with each command while running", m.Reference,
             "the desired point D at the time the step was for"),
+    KeySpec("vision/stats", "pub", "vision", "every 2 s", m.CameraStats,
+            "the camera's measured rate, latency and (marker standing still) pose noise: figures for wmr tune"),
     KeySpec("sim/truth", "pub", "simulator", "100 Hz", m.SimTruth, "true pose, wheel speeds, slips, payload"),
     KeySpec("camera/frame", "pub", "camera-sim (a camera driver on hardware)", "camera rate, 30 Hz default", None,
             "a camera frame: one JSON header line (stamp, seq, width, height, encoding, source), newline, "

@@ -116,6 +116,20 @@ class ControllerStatus(Message, frozen=True):
     slip_lat: MPerS = 0.0  #: lateral, m/s
 
 
+class CameraStats(Message, frozen=True):
+    """What the vision service measured of its camera over the last few seconds."""
+
+    stamp: Stamp
+    poses: int = 0  #: poses in the window
+    rate_hz: float = 0.0  #: poses per second
+    latency: Seconds = 0.0  #: median capture-to-publish time
+    latency_p95: Seconds = 0.0
+    static: bool = False  #: the marker stood still over the window: the noise figures are measured
+    noise_m: Metres = 0.0  #: std of the position per axis about its mean (0 unless static)
+    noise_rad: Radians = 0.0  #: std of the heading (0 unless static)
+    window: Seconds = 0.0  #: length of the window
+
+
 class SimTruth(Message, frozen=True):
     """Ground truth from the simulator (a real robot has none)."""
 
@@ -244,6 +258,7 @@ MESSAGES: tuple[type[Message], ...] = (
     WheelState,
     Reference,
     ControllerStatus,
+    CameraStats,
     SimTruth,
     BridgeHealth,
     StartRequest,

@@ -4,12 +4,15 @@ Pure functions of their settings and a random generator: :func:`camera_frames` p
 frame of a run (capture time, arrival time, noise, lost or not) before the run starts, so the
 same seed gives the same camera whatever the controller does; :func:`encoder_speeds` turns
 wheel angles into the mean speeds the wheel microcontroller reports at its feedback rate.
+:class:`PoseSpread` goes the other way: from a real camera's poses to the latency and noise
+to simulate it with.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -90,3 +93,59 @@ def encoder_speeds(phi_prev: tuple[float, float], phi_now: tuple[float, float], 
         (encoder_angle(phi_now[0]) - encoder_angle(phi_prev[0])) / dt,
         (encoder_angle(phi_now[1]) - encoder_angle(phi_prev[1])) / dt,
     )
+
+
+class CameraSpread(NamedTuple):
+    """What a camera's poses say about it over a window: the figures ``wmr tune`` takes."""
+
+    poses: int  #: poses in the window
+    rate_hz: float  #: poses per second
+    latency_s: float  #: median arrival minus capture time, s
+    latency_p95_s: float  #: its 95th percentile, s
+    static: bool  #: whether the marker stood still over the window (then the noise is measured)
+    noise_m: float  #: std of the position about its mean, m, per axis (NaN unless static)
+    noise_rad: float  #: std of the heading about its mean, rad (NaN unless static)
+
+
+class PoseSpread:
+    """The latency and, while the marker stands still, the noise of a camera's poses.
+
+    A marker that stays within ``static_m`` and ``static_rad`` of its mean over the window is
+    taken as static, and the spread of its poses about that mean is the camera's noise (the
+    tracker's and the image's together): the figure to give ``wmr tune --pose-noise-m``.
+    """
+
+    def __init__(self, window_s: float = 5.0, static_m: float = 0.005, static_rad: float = 0.02) -> None:
+        self.window_s, self.static_m, self.static_rad = window_s, static_m, static_rad
+        self._rows: list[tuple[float, float, float, float, float]] = []  # (capture, arrival, x, y, theta)
+
+    def add(self, t_capture: float, t_arrival: float, x: float, y: float, theta: float) -> None:
+        if not all(math.isfinite(v) for v in (t_capture, t_arrival, x, y, theta)):
+            return
+        self._rows.append((t_capture, t_arrival, x, y, theta))
+        cut = t_capture - self.window_s
+        if self._rows[0][0] < cut - 1.0:
+            self._rows = [r for r in self._rows if r[0] >= cut]
+
+    def spread(self, now: float) -> CameraSpread:
+        """The figures over the window that ends at capture time ``now``."""
+        lo = now - self.window_s if math.isfinite(self.window_s) else -math.inf
+        rows = np.array([r for r in self._rows if r[0] >= lo]).reshape(-1, 5)
+        n = rows.shape[0]
+        if n < 2:
+            return CameraSpread(n, 0.0, math.nan, math.nan, False, math.nan, math.nan)
+        lat = rows[:, 1] - rows[:, 0]
+        span = rows[-1, 0] - rows[0, 0]
+        rate = (n - 1) / span if span > 0 else 0.0
+        xy = rows[:, 2:4] - rows[:, 2:4].mean(axis=0)
+        th = np.angle(np.exp(1j * (rows[:, 4] - rows[0, 4])))  # about the first: no wrap at +-pi
+        th = th - th.mean()
+        static = (
+            n >= 10
+            and (span >= 0.5 * self.window_s or not math.isfinite(self.window_s))
+            and float(np.hypot(xy[:, 0], xy[:, 1]).max()) < self.static_m
+            and float(np.abs(th).max()) < self.static_rad
+        )
+        noise_m = float(np.sqrt((xy**2).mean(axis=0).mean())) if static else math.nan
+        noise_rad = float(np.sqrt((th**2).mean())) if static else math.nan
+        return CameraSpread(n, rate, float(np.median(lat)), float(np.percentile(lat, 95)), static, noise_m, noise_rad)

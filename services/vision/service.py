@@ -9,6 +9,11 @@ Poses go to ``wmr/<robot>/<pose-key>`` (default ``pose``), stamped with the fram
 time, ``source = "vision"``; a frame without the marker (or with an implausible jump) gives
 ``marker_lost = true`` and quality 0. The tracker works on the newest frame only: frames that
 arrive while it is busy are dropped (and counted), never queued.
+
+Every 2 s it publishes ``vision/stats``: the pose rate, the capture-to-publish latency and,
+while the marker stands still, the spread of its poses (the camera's noise). Its log prints
+them every 10 s as the ``wmr tune`` flags that simulate this camera. Offline, the summary
+gives the spread of a recording of a static marker.
 """
 
 from __future__ import annotations
@@ -37,12 +42,14 @@ from services.vision.frames import FrameError, decode_frame, frame_key
 from services.vision.sources import Frame, kind_of, open_source
 from wmr import keys
 from wmr.errors import ConfigError
-from wmr.messages import Pose, encode
+from wmr.messages import CameraStats, Pose, encode
+from wmr.sensing import CameraSpread, PoseSpread
 from wmr.vision.camera import Camera
 from wmr.vision.tracker import REFINEMENTS, MarkerTracker, Measurement, TrackerConfig
 
 log = logging.getLogger("wmr.vision")
-STATS_EVERY_S = 10.0
+STATS_EVERY_S = 10.0  #: how often the log line comes
+CAMERA_STATS_EVERY_S = 2.0  #: how often vision/stats is published
 CSV_COLUMNS = ("t", "x", "y", "theta", "marker_id", "quality")
 
 
@@ -237,6 +244,7 @@ def run_offline(a: argparse.Namespace, cfg: TrackerConfig) -> int:
     out = CsvOut(a.output)
     n = lost = 0
     reasons: dict[str, int] = {}
+    spread = PoseSpread(window_s=math.inf)
     t0 = time.perf_counter()
     warned = False
     try:
@@ -247,6 +255,8 @@ def run_offline(a: argparse.Namespace, cfg: TrackerConfig) -> int:
                 warned = True
             out.write(m)
             n += 1
+            if not m.lost:
+                spread.add(m.stamp, m.stamp, m.x, m.y, m.theta)
             if m.lost:
                 lost += 1
                 reasons[m.reason] = reasons.get(m.reason, 0) + 1
@@ -263,6 +273,12 @@ def run_offline(a: argparse.Namespace, cfg: TrackerConfig) -> int:
         f"{n} frames, {n - lost} poses, {lost} lost{f' ({why})' if why else ''}; "
         f"{n / max(dt, 1e-9):.1f} frames/s; wrote {a.output}"
     )
+    sp = spread.spread(math.inf)
+    if sp.static:
+        print(
+            f"the marker stood still: pose noise {1000 * sp.noise_m:.3f} mm / {sp.noise_rad:.5f} rad (std), "
+            f"for wmr tune --pose-noise-m {sp.noise_m:.6f} --pose-noise-rad {sp.noise_rad:.5f}"
+        )
     return 0
 
 
@@ -283,6 +299,8 @@ class Service:
     published: int = 0
     lost: int = 0
     put: Callable[[bytes], None] | None = None
+    put_stats: Callable[[Any], None] | None = None
+    spread: PoseSpread = field(default_factory=PoseSpread)
 
     def offer(self, item: Any) -> None:
         """On the loop: keep only the newest frame."""
@@ -321,10 +339,27 @@ class Service:
             self.put(encode(pose))
         self.published += 1
         self.lost += pose.marker_lost
-        self.latencies.append(time.time() - m.stamp)
+        now = time.time()
+        self.latencies.append(now - m.stamp)
+        if not pose.marker_lost:
+            self.spread.add(pose.stamp, now, pose.x, pose.y, pose.theta)
+
+    def camera_stats(self) -> CameraSpread:
+        """The figures over the spread's window, published as vision/stats."""
+        sp = self.spread.spread(time.time())
+        if self.put_stats is not None:
+            fin = lambda v: v if math.isfinite(v) else 0.0  # noqa: E731 - the wire carries no NaN
+            self.put_stats(
+                CameraStats(
+                    stamp=time.time(), poses=sp.poses, rate_hz=fin(sp.rate_hz), latency=max(fin(sp.latency_s), 0.0),
+                    latency_p95=max(fin(sp.latency_p95_s), 0.0), static=sp.static, noise_m=fin(sp.noise_m),
+                    noise_rad=fin(sp.noise_rad), window=self.spread.window_s,
+                )
+            )  # fmt: skip
+        return sp
 
     async def run(self) -> None:
-        last_stats = time.monotonic()
+        last_stats = last_camera = time.monotonic()
         n = 0
         while True:
             await self.wake.wait()
@@ -343,11 +378,14 @@ class Service:
             if self.a.max_frames and n >= self.a.max_frames:
                 return
             now = time.monotonic()
-            if now - last_stats >= STATS_EVERY_S:
-                self.log_stats(now - last_stats)
-                last_stats = now
+            if now - last_camera >= CAMERA_STATS_EVERY_S:
+                sp = self.camera_stats()
+                last_camera = now
+                if now - last_stats >= STATS_EVERY_S:
+                    self.log_stats(now - last_stats, sp)
+                    last_stats = now
 
-    def log_stats(self, span: float) -> None:
+    def log_stats(self, span: float, sp: CameraSpread) -> None:
         lat = sorted(self.latencies) or [0.0]
         c = self.tracking.counts
         log.info(
@@ -363,6 +401,13 @@ class Service:
         )
         self.latencies.clear()
         self.published = self.lost = 0
+        if sp.static:
+            log.info(
+                "marker static for %.0f s: pose noise %.3f mm / %.5f rad (std); to simulate this camera: "
+                "wmr tune --camera-hz %.0f --pose-latency %.3f --pose-noise-m %.6f --pose-noise-rad %.5f",
+                self.spread.window_s, 1000 * sp.noise_m, sp.noise_rad, sp.rate_hz, sp.latency_s, sp.noise_m,
+                sp.noise_rad,
+            )  # fmt: skip
 
 
 def _pace(frames: Iterator[Frame], live: bool) -> Iterator[Frame]:
@@ -388,6 +433,7 @@ async def serve_vision(node: Node, a: argparse.Namespace, cfg: TrackerConfig) ->
     )
     node._keep.append(pub)
     svc.put = pub.put
+    svc.put_stats = node.publisher("vision/stats")
     stop_reader = threading.Event()
     reader: threading.Thread | None = None
     if kind_of(a.source) == "zenoh":
