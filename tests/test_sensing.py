@@ -128,7 +128,7 @@ def test_pose_spread_measures_a_static_markers_noise_and_the_latency() -> None:
         sp.add(t, t + 0.04 + 0.01 * (k % 2), 0.5 + nx, -0.2 + ny, math.pi - 0.001 + nt)
     s = sp.spread(1000.0 + 299 / 30)
     assert s.static and s.poses in (150, 151)  # the window's edge counts
-    assert s.rate_hz == pytest.approx(30.0, rel=1e-6)
+    assert s.rate_hz == pytest.approx(30.0, rel=1e-6) and type(s.rate_hz) is float  # the wire takes no numpy
     assert s.noise_m == pytest.approx(0.0003, rel=0.15) and s.noise_rad == pytest.approx(0.002, rel=0.15)
     assert 0.04 - 1e-9 <= s.latency_s <= 0.05 + 1e-9 and s.latency_p95_s == pytest.approx(0.05)
 
