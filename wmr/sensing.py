@@ -148,4 +148,6 @@ class PoseSpread:
         )
         noise_m = float(np.sqrt((xy**2).mean(axis=0).mean())) if static else math.nan
         noise_rad = float(np.sqrt((th**2).mean())) if static else math.nan
-        return CameraSpread(n, rate, float(np.median(lat)), float(np.percentile(lat, 95)), static, noise_m, noise_rad)
+        return CameraSpread(
+            n, float(rate), float(np.median(lat)), float(np.percentile(lat, 95)), bool(static), noise_m, noise_rad
+        )
