@@ -51,3 +51,47 @@ def test_closed_loop_through_the_camera_is_within_2x_of_perfect_poses(tmp_path: 
             break
         print(f"attempt {attempt}: {'; '.join(found)}")
     assert not found, f"both attempts failed; the second: {'; '.join(found)} ({res})"
+
+
+def test_a_busy_core_slows_the_camera_but_the_wheels_do_not_swing(tmp_path: Path) -> None:
+    """The default camera path (simulator, camera-sim, vision, motor bridge, controller under
+    `wmr up`) with one core kept busy by another process, as a user's machine is: camera-sim
+    drops frames instead of falling behind, the controller measures the latency it gets and
+    the estimator carries the pose on the wheels, so the command stays smooth."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from conftest import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "XDG_STATE_HOME": str(tmp_path / "state")}
+    up = subprocess.Popen(
+        [sys.executable, "-m", "wmr", "up", "--robot", "busy", "--listen", endpoint, "--no-status",
+         "--services", "simulator,camera-sim,vision,motor_bridge,controller", "--log-dir", str(tmp_path / "logs")],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
+    )  # fmt: skip
+    hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        done = subprocess.run(
+            [sys.executable, "-m", "wmr", "experiment", "--live", "--robot", "busy", "--connect", endpoint,
+             "--trajectory", "circle", "--disturbance", "realistic", "--load-kg", "5", "--duration", "40",
+             "--settle", "20", "--out", str(tmp_path / "run"), "-q", "--json", "--no-report"],
+            capture_output=True, text=True, timeout=150, env=env,
+        )  # fmt: skip
+    finally:
+        hog.kill()
+        up.send_signal(signal.SIGINT)
+        up.wait(timeout=30)
+    logs = {p.name: p.read_text() for p in (tmp_path / "logs").glob("*.log")}
+    for name, text in logs.items():
+        assert "Traceback" not in text, (name, text[-2000:])
+    assert done.returncode == 0, done.stdout + done.stderr
+    m = json.loads(done.stdout)
+    assert m["estimator"] == "ekf"
+    assert m["pose_latency_s"] < 0.2, f"camera latency {m['pose_latency_s']:.3f} s on a busy machine"
+    assert m["steady_saturation_fraction"] == 0.0, "the wheels swung to their limits"
+    assert m["max_cmd_step_rad_s"] < 2.0, f"steady command step {m['max_cmd_step_rad_s']:.2f} rad/s"
+    assert m["steady_rms_error_m"] < 0.005, f"steady RMS {1000 * m['steady_rms_error_m']:.2f} mm"
