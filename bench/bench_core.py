@@ -7,7 +7,11 @@ ratio of medians, because these machines are shared and absolute times wander:
   implementation of the same step (``numpy_dob_step`` below, checked to give the same
   command), both fed the same recorded inputs;
 - a 120 s closed-loop run at 1 kHz physics: wall time and real-time factor (simulated seconds
-  per wall second, target >= 100).
+  per wall second, target >= 100), and the same run through the realistic camera (30 Hz,
+  66 ms, 0.5 mm) with the EKF, as a ratio to it;
+- the EKF's calls (a wheel sample; a camera pose, which re-filters its history) against the
+  DOB step, and the share of one core it takes at 100 Hz wheels and a 30 Hz camera (what the
+  live controller spends on it).
 
 Writes ``bench/results/core.json`` (not committed) and prints a table.
 """
@@ -24,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from wmr.controllers.dob import DobLaw, DobParams
+from wmr.estimator import SlipEkf
 from wmr.sim import ExperimentConfig, simulate
 from wmr.types import Pose, RefSample
 
@@ -107,6 +112,32 @@ def time_calls(fn, inputs, repeats: int) -> list[float]:  # type: ignore[no-unty
     return times
 
 
+def time_estimator() -> tuple[list[float], list[float], int]:
+    """Per-call times (us) of SlipEkf.wheels and .camera replaying a realistic 60 s run: its
+    100 Hz measured wheel speeds, and its true pose every third sample, 66 ms late (so each
+    pose re-filters about 7 wheel samples). Also the poses the gate refused (should be 0)."""
+    run = simulate(
+        ExperimentConfig(disturbance="realistic", load_kg=5.0, duration=60.0, control_hz=100.0, camera_hz=30.0,
+                         pose_latency_s=0.066)
+    )  # fmt: skip
+    t, wr, wl = run.col("t"), run.col("omega_r_meas"), run.col("omega_l_meas")
+    x, y, th = run.col("x_true"), run.col("y_true"), run.col("theta_true")
+    ekf = SlipEkf()
+    clock = time.perf_counter_ns
+    wheel_us, camera_us = [], []
+    late = round(0.066 * 100)
+    for i in range(1, t.size):
+        t0 = clock()
+        ekf.wheels(float(t[i]), float(wr[i]), float(wl[i]))
+        wheel_us.append((clock() - t0) / 1000.0)
+        if i % 3 == 0 and i > late:
+            j = i - late
+            t0 = clock()
+            ekf.camera(float(t[j]), Pose(float(x[j]), float(y[j]), float(th[j])), float(t[i]))
+            camera_us.append((clock() - t0) / 1000.0)
+    return wheel_us, camera_us, ekf.status.rejected
+
+
 def pct(xs: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(xs), q))
 
@@ -145,11 +176,15 @@ def main() -> int:
         ours_us += time_calls(ours(), inputs, 1)
         numpy_us += time_calls(theirs(), inputs, 1)
 
-    rtf, walls = [], []
+    rtf, walls, cam_walls = [], [], []
+    camera = {"camera_hz": 30.0, "pose_latency_s": 0.066, "pose_noise_m": 0.0005, "pose_noise_rad": 0.0035}
     for _ in range(3):
         run = simulate(ExperimentConfig(disturbance="realistic", load_kg=5.0, duration=120.0))
         walls.append(run.wall_time_s)
         rtf.append(120.0 / run.wall_time_s)
+        cam = simulate(ExperimentConfig(disturbance="realistic", load_kg=5.0, duration=120.0, **camera))
+        cam_walls.append(cam.wall_time_s)
+    wheel_us, camera_us, refused = time_estimator()
 
     result = {
         "controller_step_us": {"median": statistics.median(ours_us), "p99": pct(ours_us, 99), "samples": len(ours_us)},
@@ -162,6 +197,16 @@ def main() -> int:
             "runs": len(rtf),
         },
         "commands_agree_to_rad_s": worst,
+        "sim_120s_camera_ekf": {
+            "wall_s_median": statistics.median(cam_walls),
+            "over_perfect_camera_median": statistics.median(cam_walls) / statistics.median(walls),
+        },
+        "ekf_wheel_sample_us_median": statistics.median(wheel_us),
+        "ekf_camera_pose_us_median": statistics.median(camera_us),
+        "ekf_wheel_over_dob_step": statistics.median(wheel_us) / statistics.median(ours_us),
+        "ekf_camera_over_dob_step": statistics.median(camera_us) / statistics.median(ours_us),
+        "ekf_poses_refused": refused,
+        "ekf_core_share_live": (100 * statistics.median(wheel_us) + 30 * statistics.median(camera_us)) / 1e6,
     }
     out = Path(__file__).parent / "results" / "core.json"
     out.parent.mkdir(exist_ok=True)
@@ -176,6 +221,20 @@ def main() -> int:
     s = result["sim_120s_1khz"]
     wall, rtf = s["wall_s_median"], s["real_time_factor_median"]
     print(f"  120 s run, 1 kHz physics, 100 Hz control: {wall:.2f} s wall, {rtf:.0f}x real time (target >= 100x)")
+    e = result["sim_120s_camera_ekf"]
+    print(
+        f"  same run, realistic camera + EKF: {e['wall_s_median']:.2f} s wall, {e['over_perfect_camera_median']:.1f}x"
+    )
+    print(
+        f"  EKF wheel sample        : median {result['ekf_wheel_sample_us_median']:6.1f} us "
+        f"({result['ekf_wheel_over_dob_step']:.1f}x a DOB step)"
+    )
+    print(
+        f"  EKF camera pose         : median {result['ekf_camera_pose_us_median']:6.1f} us "
+        f"({result['ekf_camera_over_dob_step']:.1f}x a DOB step; re-filters its 0.5 s history)"
+    )
+    share = 100 * result["ekf_core_share_live"]
+    print(f"  EKF live load           : {share:.2f} % of one core (100 Hz wheels, 30 Hz camera)")
     print(f"wrote {out}")
     return 0
 
