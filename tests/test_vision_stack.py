@@ -95,3 +95,41 @@ def test_a_busy_core_slows_the_camera_but_the_wheels_do_not_swing(tmp_path: Path
     assert m["steady_saturation_fraction"] == 0.0, "the wheels swung to their limits"
     assert m["max_cmd_step_rad_s"] < 2.0, f"steady command step {m['max_cmd_step_rad_s']:.2f} rad/s"
     assert m["steady_rms_error_m"] < 0.005, f"steady RMS {1000 * m['steady_rms_error_m']:.2f} mm"
+
+
+def test_vision_measures_its_camera_on_a_static_marker(zenoh_router: str, zenoh_client: Any, tmp_path: Path) -> None:
+    """camera-sim renders a robot standing still, vision tracks it: vision/stats carries the
+    rate, the latency and the spread of the poses, the figures to give `wmr tune`."""
+    import time
+
+    from conftest import Tap, stop_process
+
+    from services.vision.abtest import spawn
+    from wmr import keys
+    from wmr.messages import CameraStats, SimTruth, encode
+
+    robot = "static"
+    procs = [
+        spawn(["-m", "wmr", name, "--robot", robot, "--connect", zenoh_router, *extra], tmp_path / f"{name}.log")
+        for name, extra in (("camera-sim", ["--rate", "30"]), ("vision", []))
+    ]
+    tap = Tap(zenoh_client, robot, {"vision/stats": CameraStats}, time.time)
+    try:
+        deadline = time.monotonic() + 40.0
+        k = 0
+        while time.monotonic() < deadline:  # the simulator's truth at 100 Hz: the robot at rest
+            k += 1
+            truth = SimTruth(stamp=time.time(), t_sim=k / 100, x=0.3, y=-0.2, theta=0.7, right=0.0, left=0.0)
+            zenoh_client.put(keys.key(robot, "sim/truth"), encode(truth))
+            if any(m.static for m in tap.messages("vision/stats", 0.0)):
+                break
+            time.sleep(0.01)
+    finally:
+        for p in procs:
+            stop_process(p)
+    stats = [m for m in tap.messages("vision/stats", 0.0) if m.static]
+    assert stats, [(m.poses, m.static) for m in tap.messages("vision/stats", 0.0)]
+    s = stats[-1]
+    assert 25.0 < s.rate_hz < 35.0 and s.window == 5.0
+    assert 0.0 < s.latency < 0.2 and s.latency <= s.latency_p95
+    assert 0.0 < s.noise_m < 0.0005 and 0.0 < s.noise_rad < 0.005  # sub-millimetre: a sharp marker
