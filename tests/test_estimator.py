@@ -119,6 +119,29 @@ def test_a_late_pose_corrects_the_state_at_its_capture_time() -> None:
     assert late.state()[0] > truth_straight(1.0).x + 1e-4
 
 
+def test_a_pose_ahead_of_the_wheel_samples_gives_the_in_order_answer() -> None:
+    """Poses and wheel samples travel different paths: on a loaded machine a pose can arrive
+    before the wheel samples of its own capture time. The filter puts each sample where it
+    belongs, so the answer is the in-order one (and no stretch of time is counted twice)."""
+    p = EstimatorParams(smooth_s=0.0)
+    in_order, pose_first = SlipEkf(p), SlipEkf(p)
+    for ekf in (in_order, pose_first):
+        ekf.camera(0.0, truth_straight(0.0), 0.0)
+        straight_run(ekf, 0.5)
+    seen = Pose(truth_straight(0.55).x + 0.001, 0.0005, 0.0)
+    samples = [(k / 100, 2.0 + 0.1 * k % 3, 2.0) for k in range(51, 61)]
+    for t, wr, wl in samples:
+        in_order.wheels(t, wr, wl)
+        if t == 0.55:
+            in_order.camera(0.55, seen, 0.56)
+    pose_first.camera(0.55, seen, 0.53)  # here before the samples of 0.51 .. 0.55
+    for t, wr, wl in samples:
+        pose_first.wheels(t, wr, wl)
+    np.testing.assert_allclose(pose_first.state(), in_order.state(), atol=1e-12)
+    np.testing.assert_allclose(pose_first.covariance(), in_order.covariance(), atol=1e-15)
+    assert pose_first.status.rejected == 0
+
+
 def test_poses_out_of_order_give_the_in_order_answer() -> None:
     p = EstimatorParams(smooth_s=0.0)
     a, b = SlipEkf(p), SlipEkf(p)

@@ -9,7 +9,7 @@ import pytest
 
 from wmr.errors import ConfigError
 from wmr.metrics import compute_metrics
-from wmr.sensing import TICKS_PER_REV, CameraModel, PoseSpread, camera_frames, encoder_speeds
+from wmr.sensing import TICKS_PER_REV, CameraModel, ClockMap, PoseSpread, camera_frames, encoder_speeds
 from wmr.sim import ExperimentConfig, simulate
 
 LIMIT = 10.0
@@ -142,3 +142,23 @@ def test_pose_spread_of_a_moving_marker_claims_no_noise() -> None:
     assert not s.static and math.isnan(s.noise_m) and s.latency_s == pytest.approx(0.03)
     sp.add(math.nan, 0.0, 0.0, 0.0, 0.0)  # ignored
     assert PoseSpread().spread(0.0).poses == 0
+
+
+def test_clock_map_takes_the_jitter_out_of_arrival_stamps() -> None:
+    rng = np.random.default_rng(5)
+    cm = ClockMap(window_s=10.0)
+    t_us = 4_294_000_000  # wraps after a second
+    host0 = 1_700_000_000.0
+    errors = []
+    for k in range(3000):  # 30 s at 100 Hz, each frame 1 ms to 41 ms late
+        dev = t_us + k * 10_000
+        sent = host0 + k * 0.01
+        stamp = cm.host_time(dev % 2**32, sent + 0.001 + 0.04 * rng.random() ** 3)
+        if k > 300:
+            errors.append(stamp - sent)
+    e = np.array(errors)
+    assert e.max() - e.min() < 0.002  # the arrival jitter (40 ms) is gone
+    assert e.min() >= 0.0 and e.max() < 0.004  # off by about the smallest delay
+    # The device restarts: its counter starts again near 0; the map starts over at once.
+    s = cm.host_time(5_000, host0 + 30.0 + 0.002)
+    assert cm.resets == 1 and abs(s - (host0 + 30.0 + 0.002)) < 1e-9

@@ -63,8 +63,12 @@ def test_a_busy_core_slows_the_camera_but_the_wheels_do_not_swing(tmp_path: Path
     import signal
     import subprocess
     import sys
+    import time
 
-    from conftest import free_port
+    import zenoh
+    from conftest import free_port, service_alive, wait_until
+
+    from services.runtime import ZenohSettings, zenoh_config
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "XDG_STATE_HOME": str(tmp_path / "state")}
@@ -75,6 +79,14 @@ def test_a_busy_core_slows_the_camera_but_the_wheels_do_not_swing(tmp_path: Path
     )  # fmt: skip
     hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
     try:
+        wait_until(lambda: (tmp_path / "logs" / "controller.log").exists(), 30, "wmr up started its router")
+        time.sleep(1.0)
+        session = zenoh.open(zenoh_config(ZenohSettings(connect=(endpoint,))))
+        try:
+            for name in ("simulator", "camera-sim", "vision", "motor_bridge", "controller"):
+                wait_until(lambda n=name: service_alive(session, "busy", n), 60, f"{name} alive")
+        finally:
+            session.close()
         done = subprocess.run(
             [sys.executable, "-m", "wmr", "experiment", "--live", "--robot", "busy", "--connect", endpoint,
              "--trajectory", "circle", "--disturbance", "realistic", "--load-kg", "5", "--duration", "40",
@@ -83,6 +95,7 @@ def test_a_busy_core_slows_the_camera_but_the_wheels_do_not_swing(tmp_path: Path
         )  # fmt: skip
     finally:
         hog.kill()
+        hog.wait()
         up.send_signal(signal.SIGINT)
         up.wait(timeout=30)
     logs = {p.name: p.read_text() for p in (tmp_path / "logs").glob("*.log")}

@@ -232,9 +232,23 @@ class SlipEkf:
         self._wheels, self._wheel_t = (w_r, w_l), t
         if not self._hist:
             return
-        last = self._hist[-1]
-        x, p = self._predict(last.x, last.p, t - last.t, w_r, w_l)
-        self._hist.append(_Entry(t, 0, (w_r, w_l, 0.0), x, p))
+        h = self._hist
+        # The sample covers (previous sample, t]. Camera poses captured since the previous sample
+        # were carried to their capture time on held speeds (the poses travel another path and
+        # can come first): filter them again with this sample's, the ones after t after it.
+        i0 = len(h)
+        while i0 > 1 and h[i0 - 1].kind == 1:
+            i0 -= 1
+        if i0 == len(h):
+            x, p = self._predict(h[-1].x, h[-1].p, t - h[-1].t, w_r, w_l)
+            h.append(_Entry(t, 0, (w_r, w_l, 0.0), x, p))
+        else:
+            tail = h[i0:]
+            before = h[-1].x
+            del h[i0:]
+            mine = _Entry(t, 0, (w_r, w_l, 0.0), before, h[-1].p)  # x, p: the replay fills them in
+            self._replay([e for e in tail if e.t <= t] + [mine] + [e for e in tail if e.t > t])
+            self._shift_output(before, h[-1].x, h[-1].t)
         self._trim(t)
 
     def camera(self, t_capture: float, pose: Pose, t_arrival: float) -> str:

@@ -151,3 +151,49 @@ class PoseSpread:
         return CameraSpread(
             n, float(rate), float(np.median(lat)), float(np.percentile(lat, 95)), bool(static), noise_m, noise_rad
         )
+
+
+class ClockMap:
+    """A device's clock (a microcontroller's wrapping microsecond counter) on the host's.
+
+    A frame read on the host at ``host_now`` left the device at its time ``t_dev``; the host
+    reads it some transmission-and-scheduling delay later, and on a loaded machine that delay
+    jitters by tens of milliseconds. Stamped on arrival, 100 Hz wheel samples would carry that
+    jitter into the odometry (at 0.3 m/s, 20 ms is 6 mm). The offset host - device is the
+    delay plus a constant; its minimum over the last ``window_s`` is the least-delayed frame,
+    so ``t_dev`` plus that minimum is the frame's time on the host's clock, off by the smallest
+    delay only and free of the jitter. The window follows a slow drift of the two clocks; an
+    offset more than ``reset_s`` from the minimum (the device restarted, or the link stalled for
+    that long) starts the map over.
+    """
+
+    def __init__(self, window_s: float = 10.0, wrap: int = 2**32, tick_s: float = 1e-6, reset_s: float = 1.0) -> None:
+        self.window_s, self.wrap, self.tick_s, self.reset_s = window_s, wrap, tick_s, reset_s
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the device's clock (a reconnect, a new device)."""
+        self._last: int | None = None
+        self._dev = 0.0  # unwrapped device time, s
+        self._mins: list[tuple[float, float]] = []  # (device time, offset), offsets increasing
+        self.resets = 0
+
+    def host_time(self, ticks: int, host_now: float) -> float:
+        """The host time at which the device's counter read ``ticks``."""
+        if self._last is not None:
+            self._dev += ((ticks - self._last) % self.wrap) * self.tick_s
+        else:
+            self._dev = ticks * self.tick_s
+        self._last = ticks
+        off = host_now - self._dev
+        m = self._mins
+        if m and abs(off - m[0][1]) > self.reset_s:
+            self._dev, m[:] = ticks * self.tick_s, []
+            off = host_now - self._dev
+            self.resets += 1
+        while m and m[-1][1] >= off:
+            m.pop()
+        m.append((self._dev, off))
+        while m[0][0] < self._dev - self.window_s:
+            m.pop(0)
+        return self._dev + m[0][1]

@@ -40,6 +40,7 @@ from wmr import protocol as p
 from wmr.errors import ConfigError
 from wmr.messages import BridgeHealth, WheelCommand, WheelState
 from wmr.params import RobotParams
+from wmr.sensing import ClockMap
 
 from .link import DeviceInfo, LinkError, LinkLost, SerialLink, VersionMismatch
 
@@ -99,6 +100,7 @@ class Bridge:
         self.loop = node.loop
         self.link: SerialLink | None = None
         self.info: DeviceInfo | None = None
+        self.clock_map = ClockMap()  #: the MCU's feedback times on this host's clock
         self.state = "connecting"
         self.error = ""
         # command
@@ -239,7 +241,10 @@ class Bridge:
             return
         self.put_state(
             WheelState(
-                stamp=time.time(), seq=self.state_seq, right=fb.speed_right, left=fb.speed_left,
+                # The MCU's sample time on our clock: a stamp taken on arrival would carry the
+                # serial and scheduling jitter into the odometry (see wmr.sensing.ClockMap).
+                stamp=self.clock_map.host_time(fb.t_us, time.time()), seq=self.state_seq,
+                right=fb.speed_right, left=fb.speed_left,
                 angle_right=fb.ticks_right * k, angle_left=fb.ticks_left * k,
                 setpoint_right=fb.setpoint_right, setpoint_left=fb.setpoint_left,
                 voltage_right=fb.volts_right, voltage_left=fb.volts_left, command_source=source,
@@ -303,6 +308,7 @@ class Bridge:
 
     async def _run_connected(self, link: SerialLink, info: DeviceInfo) -> None:
         self.link, self.info = link, info
+        self.clock_map.reset()  # another device, or the same one restarted: its clock starts over
         self.state, self.error = "connected", ""
         self.connections += 1
         if self.connections > 1:
