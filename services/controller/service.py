@@ -340,6 +340,7 @@ class ControllerService:
         self.latencies: deque[float] = deque(maxlen=60)  #: arrival - capture of the last camera poses
         self.t_prev_step = math.nan  #: the time the previous step was for (its wheels start there)
         self.accept_from = -math.inf  #: camera poses captured before this are ignored (estimator)
+        self.step_due = False  #: a step is queued behind what is waiting on the loop
         self.state = IDLE
         self.reason = "no run"
         self.deadman_cause = ""  #: "no pose", "marker lost" or "step failed: ..."
@@ -406,11 +407,26 @@ class ControllerService:
         if not all(math.isfinite(v) for v in (ws.stamp, ws.right, ws.left)):
             return
         self.est.wheels(ws.stamp, ws.right, ws.left)
-        if self.estimator == "ekf" and self.run is not None and self.state == RUNNING:
-            t = self.clock()
-            pose = self.est.pose_at(t) if self.pose_usable(t) else None
-            if pose is not None:  # else the deadman decides (tick)
-                self.step(t, pose, t, t)
+        if self.estimator == "ekf" and not self.step_due:
+            # One step after whatever else is waiting on the loop: after a stall the queued
+            # wheel states and poses all go into the estimator first and one step follows, on
+            # the newest of them (stepping on each stale one would act on a pose extrapolated
+            # far past its data, and send a burst of outdated commands).
+            self.step_due = True
+            try:
+                asyncio.get_running_loop().call_soon(self.step_estimated)
+            except RuntimeError:  # no loop (a direct call): step now
+                self.step_estimated()
+
+    def step_estimated(self) -> None:
+        """A step on the pose the estimator gives for now (the newest wheel state is in)."""
+        self.step_due = False
+        if self.run is None or self.state != RUNNING:
+            return
+        t = self.clock()
+        pose = self.est.pose_at(t) if self.pose_usable(t) else None
+        if pose is not None:  # else the deadman decides (tick)
+            self.step(t, pose, t, t)
 
     def pose_usable(self, t: float) -> bool:
         """Whether an accepted camera pose was captured within deadman_s of ``t``."""
