@@ -127,7 +127,7 @@ def rows_from_wire(rs: Resolved, got: dict[str, list[Any]], t0: float) -> np.nda
         cmd = cmds[st.pose_stamp]
         t_run = st.pose_stamp - t0
         ref = rs.trajectory.sample(t_run)
-        tr = _at(truth, truth_t, st.pose_stamp)
+        tr = _truth_at(truth, truth_t, st.pose_stamp)
         ws = _at(states, state_t, st.pose_stamp)
         if tr is not None:
             true_pose = CorePose(tr.x, tr.y, tr.theta)
@@ -177,6 +177,24 @@ def camera_figures(statuses: list[Any], t0: float) -> dict[str, Any]:
         "poses_rejected": max((s.poses_rejected for s in run), default=0),
         "estimator_reinits": max((s.estimator_reinits for s in run), default=0),
     }
+
+
+def _truth_at(truth: list[Any], stamps: list[float], t: float) -> Any:
+    """The ground truth at ``t``: the pose interpolated between the samples either side (at
+    100 Hz the newest one before ``t`` is up to 10 ms old, 1 mm of motion at 0.1 m/s), the
+    rest from the one before. None if there is no truth."""
+    i = bisect.bisect_right(stamps, t)
+    if not truth:
+        return None
+    if i == 0 or i == len(truth):
+        return truth[max(i - 1, 0)]
+    a, b = truth[i - 1], truth[i]
+    span = b.stamp - a.stamp
+    if not span > 0.0 or b.t_sim < a.t_sim:  # a reset between them: do not blend across it
+        return a
+    f = (t - a.stamp) / span
+    dth = math.remainder(b.theta - a.theta, 2.0 * math.pi)
+    return msgspec.structs.replace(a, x=a.x + f * (b.x - a.x), y=a.y + f * (b.y - a.y), theta=a.theta + f * dth)
 
 
 def _at(items: list[Any], stamps: list[float], t: float) -> Any:
