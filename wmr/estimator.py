@@ -244,11 +244,11 @@ class SlipEkf:
             h.append(_Entry(t, 0, (w_r, w_l, 0.0), x, p))
         else:
             tail = h[i0:]
-            before = h[-1].x
+            old = h[-1]
             del h[i0:]
-            mine = _Entry(t, 0, (w_r, w_l, 0.0), before, h[-1].p)  # x, p: the replay fills them in
+            mine = _Entry(t, 0, (w_r, w_l, 0.0), old.x, old.p)  # x, p: the replay fills them in
             self._replay([e for e in tail if e.t <= t] + [mine] + [e for e in tail if e.t > t])
-            self._shift_output(before, h[-1].x, h[-1].t)
+            self._shift_output(self._carried(old, h[-1].t, (w_r, w_l)), h[-1].x, h[-1].t)
         self._trim(t)
 
     def camera(self, t_capture: float, pose: Pose, t_arrival: float) -> str:
@@ -293,13 +293,13 @@ class SlipEkf:
         self._first_reject = math.nan
         self.accepted += 1
         self._last_accept = max(self._last_accept, t_capture)
-        before = self._hist[-1].x
+        old = self._hist[-1]
         tail = self._hist[i:]
         del self._hist[i:]
         self._hist.append(_Entry(t_capture, 1, (pose.x, pose.y, pose.theta), x_new, p_new))
         self._replay(tail)
         after = self._hist[-1].x
-        self._shift_output(before, after, self._hist[-1].t)
+        self._shift_output(self._carried(old, self._hist[-1].t, self._wheels), after, self._hist[-1].t)
         return "accepted"
 
     # --- outputs ----------------------------------------------------------------------------
@@ -354,6 +354,11 @@ class SlipEkf:
         self._last_accept = t
         self._first_reject = math.nan
         self.reinits += 1
+
+    def _carried(self, e: _Entry, t: float, wheels: tuple[float, float]) -> np.ndarray:
+        """Entry ``e``'s state carried to time ``t`` on ``wheels``: what the output showed for
+        ``t`` before a correction (compared at the same instant, a correction is not motion)."""
+        return self._predict(e.x, None, t - e.t, *wheels)[0] if t > e.t else e.x
 
     def _wheels_after(self, i: int) -> tuple[float, float]:
         """The wheel speeds acting just after entry i-1: the next wheel sample's, else the newest."""
