@@ -132,6 +132,7 @@ def test_dashboard_drives_the_stack_from_the_browser(dashboard_stack: dict[str, 
             ctx = browser.new_context(viewport={"width": 1280, "height": 800}, accept_downloads=True)
             page, other = ctx.new_page(), ctx.new_page()
             for pg in (page, other):
+                pg.bring_to_front()  # a background tab gets no animation frames, which the wait needs
                 pg.goto(dashboard_stack["url"])
                 pg.wait_for_selector("#wmr-status", timeout=30_000)
             wait_until(lambda: status(page).get("state") in ("idle", "estop"), 10, "controller status on the page")
