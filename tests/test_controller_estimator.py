@@ -11,7 +11,6 @@ at the encoders' rate on the pose estimated for the instant it commands.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import itertools
 import math
 import random
@@ -23,15 +22,14 @@ import pytest
 import zenoh
 
 from services.controller.service import ControllerConfig
-from tests.test_controller_service import CIRCLE, WHEEL_TAU, ask, at_circle_start, service, start_circle
+from tests.test_controller_service import CIRCLE, Bot, ask, at_circle_start, service, start_circle
 from wmr import keys
-from wmr.messages import ControllerStatus, Pose, WheelCommand, WheelState, decode, encode
+from wmr.messages import Pose, WheelCommand, WheelState, encode
 from wmr.trajectories import make_trajectory
 from wmr.tune import LIVE_TUNING
 
 ROBOT = "t1"  # the helpers of test_controller_service talk to this robot
 pytestmark = pytest.mark.realtime
-R, B = 0.06, 0.155
 WHEEL_HZ, CAMERA_HZ = 100.0, 30.0
 LATENCY, NOISE_M, NOISE_RAD = 0.066, 0.0005, 0.0035
 
@@ -40,48 +38,16 @@ def k(suffix: str) -> str:
     return keys.key(ROBOT, suffix)
 
 
-class CameraBot:
-    """The unicycle with 100 Hz encoders and a late, noisy 30 Hz camera."""
+class CameraBot(Bot):
+    """The unicycle of test_controller_service with 100 Hz encoders and a late, noisy 30 Hz camera."""
 
     def __init__(self, session: zenoh.Session, x: float, y: float, theta: float) -> None:
-        self.session = session
-        self.x, self.y, self.theta = x, y, theta
-        self.wr = self.wl = 0.0
-        self.cmd = (0.0, 0.0)
+        super().__init__(session, x, y, theta)
         self.rng = random.Random(1)
         self.send_wheels = True
         self.lose = 0  #: the next this many frames have marker_lost
         self.outlier = False  #: the next frame is 10 cm off
-        self.seq = 0
         self.truth: list[tuple[float, float, float]] = []  #: (t, x, y) at every wheel tick
-        self.poses: list[Pose] = []
-        self.cmds: list[tuple[float, WheelCommand]] = []
-        self.status: list[ControllerStatus] = []
-        self.subs = [
-            session.declare_subscriber(k("wheels/cmd"), self._on_cmd),
-            session.declare_subscriber(
-                k("controller/status"),
-                lambda s: self.status.append(decode(ControllerStatus, s.payload.to_bytes())),
-            ),
-        ]
-        self.task: asyncio.Task[None] | None = None
-
-    def _on_cmd(self, sample: zenoh.Sample) -> None:
-        msg = decode(WheelCommand, sample.payload.to_bytes())
-        self.cmd = (msg.right, msg.left)
-        self.cmds.append((time.time(), msg))
-
-    def advance(self, dt: float) -> None:
-        n = max(1, round(dt / 0.001))
-        h = dt / n
-        g = 1.0 - math.exp(-h / WHEEL_TAU)
-        for _ in range(n):
-            self.wr += g * (self.cmd[0] - self.wr)
-            self.wl += g * (self.cmd[1] - self.wl)
-            v = R * (self.wr + self.wl) / 2
-            self.x += v * math.cos(self.theta) * h
-            self.y += v * math.sin(self.theta) * h
-            self.theta += R * (self.wr - self.wl) / (2 * B) * h
 
     def _deliver(self, p: Pose) -> None:
         self.poses.append(p)
@@ -119,17 +85,6 @@ class CameraBot:
                 source="test",
             )
             loop.call_later(LATENCY, self._deliver, p)
-
-    def start(self) -> None:
-        self.task = asyncio.ensure_future(self._loop())
-
-    async def stop(self) -> None:
-        if self.task is not None:
-            self.task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self.task
-        for s in self.subs:
-            s.undeclare()
 
     def true_error(self, t0: float, after: float) -> list[float]:
         traj = make_trajectory("circle", **CIRCLE)
