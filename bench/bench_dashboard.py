@@ -39,7 +39,7 @@ import zenoh
 from dashboard.chromium import launch_chromium
 from services.runtime import ZenohSettings, zenoh_config
 from wmr import keys
-from wmr.messages import ControllerStatus, decode
+from wmr.messages import ControllerStatusMsg, decode
 
 ROBOT = "benchdash"
 REPO = Path(__file__).resolve().parents[1]
@@ -115,7 +115,7 @@ class StatusTap:
 
         def on(sample: zenoh.Sample) -> None:
             try:
-                st = decode(ControllerStatus, sample.payload.to_bytes())
+                st = decode(ControllerStatusMsg, sample.payload.to_bytes())
             except (msgspec.DecodeError, msgspec.ValidationError):
                 return
             with self.lock:

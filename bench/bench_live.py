@@ -3,7 +3,7 @@
 Both legs run through the same router on loopback, in the same run:
 
 - bare: this process publishes a ping, an echo process answers with a pong;
-- stack: this process publishes a Pose, the controller service answers with a WheelCommand
+- stack: this process publishes a PoseMsg, the controller service answers with a WheelCommandMsg
   (pose_stamp = the pose's stamp), exactly the path a camera pose takes to the wheels.
 
 Reported: p50 and p99 of each over >= 5000 samples, and their ratio (goal: stack p99 under 2x
@@ -28,7 +28,7 @@ import zenoh
 
 from services.runtime import ZenohSettings, query_sync, zenoh_config
 from wmr import keys
-from wmr.messages import Pose, StartRequest, WheelCommand, decode, encode
+from wmr.messages import PoseMsg, StartRequest, WheelCommandMsg, decode, encode
 
 N = int(os.environ.get("WMR_BENCH_SAMPLES", "6000"))
 RATE_HZ = 200.0  # well above camera rate, so the run is short; each sample is independent
@@ -77,7 +77,7 @@ def bare_round_trips(session: zenoh.Session, n: int) -> list[float]:
     sub = session.declare_subscriber("bench/pong", on_pong)
     pub = session.declare_publisher("bench/ping")
     time.sleep(0.3)
-    payload_pad = b"x" * 180  # about the size of a Pose message
+    payload_pad = b"x" * 180  # about the size of a PoseMsg message
     for i in range(n + 200):
         sent[i] = time.perf_counter()
         pub.put(i.to_bytes(8, "little") + payload_pad)
@@ -96,7 +96,7 @@ def stack_round_trips(session: zenoh.Session, n: int) -> list[float]:
 
     def on_cmd(sample: zenoh.Sample) -> None:
         try:
-            cmd = decode(WheelCommand, sample.payload.to_bytes())
+            cmd = decode(WheelCommandMsg, sample.payload.to_bytes())
         except Exception:
             return
         t = sent.pop(cmd.pose_stamp, None)
@@ -115,7 +115,7 @@ def stack_round_trips(session: zenoh.Session, n: int) -> list[float]:
     for i in range(n + 200):
         stamp = time.time()
         t = (stamp - t0) * 0.1
-        pose = Pose(stamp=stamp, seq=i, x=math.cos(t) - 0.01, y=math.sin(t), theta=t + math.pi / 2, source="bench")
+        pose = PoseMsg(stamp=stamp, seq=i, x=math.cos(t) - 0.01, y=math.sin(t), theta=t + math.pi / 2, source="bench")
         sent[stamp] = time.perf_counter()
         pub.put(encode(pose))
         time.sleep(1.0 / RATE_HZ)

@@ -63,10 +63,10 @@ from wmr.errors import ConfigError
 from wmr.messages import (
     BridgeHealth,
     CommandReply,
-    ControllerStatus,
+    ControllerStatusMsg,
     Empty,
     Message,
-    Pose,
+    PoseMsg,
     Reference,
     ResetPose,
     SetDisturbance,
@@ -75,7 +75,7 @@ from wmr.messages import (
     SimTruth,
     StartRequest,
     StopRequest,
-    WheelCommand,
+    WheelCommandMsg,
     WheelState,
 )
 from wmr.params import RobotParams
@@ -146,10 +146,10 @@ class Dashboard:
     def declare(self) -> None:
         n, s = self.node, self.state
         subs: tuple[tuple[str, type[Message], Callable[[Any], None]], ...] = (
-            ("pose", Pose, s.on_pose),
+            ("pose", PoseMsg, s.on_pose),
             ("sim/truth", SimTruth, s.on_truth),
-            ("controller/status", ControllerStatus, self._on_status),
-            ("wheels/cmd", WheelCommand, s.on_cmd),
+            ("controller/status", ControllerStatusMsg, self._on_status),
+            ("wheels/cmd", WheelCommandMsg, s.on_cmd),
             ("wheels/state", WheelState, s.on_wheels),
             ("reference", Reference, s.on_reference),
             ("bridge/health", BridgeHealth, s.on_bridge),
@@ -158,7 +158,7 @@ class Dashboard:
             n.subscribe(suffix, kind, handler)
         n.watch_liveliness(keys.alive_key(n.robot, "*"), self._on_alive)
 
-    def _on_status(self, st: ControllerStatus) -> None:
+    def _on_status(self, st: ControllerStatusMsg) -> None:
         prev = self.state.latest_status
         self.state.on_status(st)
         if prev is None or prev.state != st.state:

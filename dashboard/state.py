@@ -22,17 +22,17 @@ import numpy as np
 from wmr.messages import (
     BridgeHealth,
     CommandReply,
-    ControllerStatus,
-    Pose,
+    ControllerStatusMsg,
+    PoseMsg,
     Reference,
     SimTruth,
-    WheelCommand,
+    WheelCommandMsg,
     WheelState,
 )
 from wmr.model import slip_disturbance, tracking_error
 from wmr.params import RobotParams
 from wmr.trajectories import Trajectory, Waypoints, make_trajectory
-from wmr.types import Pose as CorePose
+from wmr.types import Pose
 
 HISTORY_S = 120.0  #: longest chart window, s
 RATE_SPAN = 10  #: poses used for the instantaneous pose rate
@@ -285,10 +285,10 @@ class DashboardState:
         self.truth = Ring(n100, 4)  #: t, x, y, theta
         self.d_true = Ring(n100, 3)  #: t, d1, d2 (eq 8 at the true error)
         self.slip_true = Ring(n100, 4)  #: t, true slip: speed, lateral (m/s), yaw (rad/s)
-        self.latest_status: ControllerStatus | None = None
-        self.latest_pose: Pose | None = None
+        self.latest_status: ControllerStatusMsg | None = None
+        self.latest_pose: PoseMsg | None = None
         self.latest_truth: SimTruth | None = None
-        self.latest_cmd: WheelCommand | None = None
+        self.latest_cmd: WheelCommandMsg | None = None
         self.latest_wheels: WheelState | None = None
         self.latest_ref: Reference | None = None
         self.run: RunInfo | None = None
@@ -304,7 +304,7 @@ class DashboardState:
 
     # --- inputs ---------------------------------------------------------------------------
 
-    def on_pose(self, p: Pose) -> None:
+    def on_pose(self, p: PoseMsg) -> None:
         self.messages += 1
         if p.marker_lost:
             self.latest_pose = p
@@ -324,11 +324,11 @@ class DashboardState:
         run = self.run
         if run is not None and run.traj is not None and self._running():
             ref = run.traj.sample(tr.stamp - run.t0)
-            te1, te2, _, _ = tracking_error(CorePose(tr.x, tr.y, tr.theta), ref)
+            te1, te2, _, _ = tracking_error(Pose(tr.x, tr.y, tr.theta), ref)
             d1, d2 = slip_disturbance(te1, te2, tr.gamma_dot_right, tr.gamma_dot_left, tr.eta_dot, self.robot.b)
             self.d_true.append(tr.stamp, d1, d2)
 
-    def on_status(self, st: ControllerStatus) -> None:
+    def on_status(self, st: ControllerStatusMsg) -> None:
         self.messages += 1
         prev = self.latest_status
         self.latest_status = st
@@ -350,7 +350,7 @@ class DashboardState:
         if prev is not None and prev.state != st.state and st.state in ("idle", "estop"):
             self.ref_trace.clear()
 
-    def on_cmd(self, c: WheelCommand) -> None:
+    def on_cmd(self, c: WheelCommandMsg) -> None:
         self.messages += 1
         self.latest_cmd = c
         self.cmds.append(c.stamp, c.right, c.left)

@@ -35,9 +35,9 @@ from wmr.errors import ConfigError
 from wmr.experiment import default_title, json_ready, staged_dir, write_run_files
 from wmr.messages import (
     BridgeHealth,
-    ControllerStatus,
+    ControllerStatusMsg,
     Message,
-    Pose,
+    PoseMsg,
     Reference,
     ResetPose,
     SetDisturbance,
@@ -45,14 +45,14 @@ from wmr.messages import (
     SimTruth,
     StartRequest,
     StopRequest,
-    WheelCommand,
+    WheelCommandMsg,
     WheelState,
     decode,
 )
 from wmr.metrics import compute_metrics
 from wmr.model import slip_disturbance, tracking_error
 from wmr.sim import COLUMNS, ExperimentConfig, Resolved, RunResult, initial_pose, resolve
-from wmr.types import Pose as CorePose
+from wmr.types import Pose
 
 if TYPE_CHECKING:
     from wmr.campaign import PlannedRun
@@ -65,10 +65,10 @@ EXIT_FAULT = 3  #: exit code of a live run ended early: a service or the router 
 EXIT_STRICT = 4  #: exit code under --strict when the run had outages, deadman time, reconnects or refusals
 
 WATCHED: dict[str, type[Message]] = {
-    "pose": Pose,
-    "wheels/cmd": WheelCommand,
+    "pose": PoseMsg,
+    "wheels/cmd": WheelCommandMsg,
     "wheels/state": WheelState,
-    "controller/status": ControllerStatus,
+    "controller/status": ControllerStatusMsg,
     "reference": Reference,
     "sim/truth": SimTruth,
     "bridge/health": BridgeHealth,
@@ -247,18 +247,18 @@ def rows_from_wire(rs: Resolved, got: dict[str, list[Any]], t0: float) -> np.nda
         # recordings from before it) the camera pose the step answered.
         if st.state != "running" or st.pose_stamp not in cmds or not (st.estimator or st.pose_stamp in poses):
             continue
-        pose = CorePose(st.x, st.y, st.theta) if st.estimator else poses[st.pose_stamp]
+        pose = Pose(st.x, st.y, st.theta) if st.estimator else poses[st.pose_stamp]
         cmd = cmds[st.pose_stamp]
         t_run = st.pose_stamp - t0
         ref = rs.trajectory.sample(t_run)
         tr = _truth_at(truth, truth_t, st.pose_stamp)
         ws = _at(states, state_t, st.pose_stamp)
         if tr is not None:
-            true_pose = CorePose(tr.x, tr.y, tr.theta)
+            true_pose = Pose(tr.x, tr.y, tr.theta)
             gd_r, gd_l, eta = tr.gamma_dot_right, tr.gamma_dot_left, tr.eta_dot
             w_r, w_l, payload = tr.right, tr.left, tr.payload_kg
         else:  # hardware: no ground truth, the measured pose stands in for it
-            true_pose = CorePose(pose.x, pose.y, pose.theta)
+            true_pose = Pose(pose.x, pose.y, pose.theta)
             gd_r = gd_l = eta = 0.0
             w_r, w_l = (ws.right, ws.left) if ws else (0.0, 0.0)
             payload = rs.cfg.load_kg
@@ -340,15 +340,15 @@ def check_stack(session: zenoh.Session, robot: str, connect: str) -> bool:
     return "simulator" in alive
 
 
-def controller_busy(session: zenoh.Session, robot: str, wait_s: float = 0.6) -> ControllerStatus | None:
+def controller_busy(session: zenoh.Session, robot: str, wait_s: float = 0.6) -> ControllerStatusMsg | None:
     """The controller's status if it is in a run (running, or stopped by its deadman), else None.
 
     The controller publishes its status at least at 10 Hz, so ``wait_s`` sees one."""
-    seen: list[ControllerStatus] = []
+    seen: list[ControllerStatusMsg] = []
 
     def on_sample(sample: zenoh.Sample) -> None:
         with contextlib.suppress(msgspec.DecodeError, msgspec.ValidationError):
-            seen.append(decode(ControllerStatus, sample.payload.to_bytes()))
+            seen.append(decode(ControllerStatusMsg, sample.payload.to_bytes()))
 
     sub = session.declare_subscriber(keys.key(robot, "controller/status"), on_sample)
     try:
@@ -360,7 +360,7 @@ def controller_busy(session: zenoh.Session, robot: str, wait_s: float = 0.6) -> 
     return seen[-1] if seen and seen[-1].state in ("running", "deadman") else None
 
 
-def run_events(statuses: list[ControllerStatus], t0: float) -> tuple[int, float | None]:
+def run_events(statuses: list[ControllerStatusMsg], t0: float) -> tuple[int, float | None]:
     """(deadman trips, t_run at which the run was replaced by another start or None) from the
     controller's statuses since ``t0``."""
     trips, replaced, last = 0, None, None

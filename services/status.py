@@ -23,7 +23,7 @@ from services.router import open_client
 from services.runtime import DEFAULT_ROUTER
 from wmr import keys
 from wmr.errors import ConfigError
-from wmr.messages import BridgeHealth, ControllerStatus, Message, WheelCommand, WheelState, decode
+from wmr.messages import BridgeHealth, ControllerStatusMsg, Message, WheelCommandMsg, WheelState, decode
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -61,8 +61,8 @@ def snapshot(session: zenoh.Session, robot: str, listen_s: float) -> dict[str, A
         return session.declare_subscriber(keys.key(robot, suffix), on_sample)
 
     subs = [
-        listener("controller/status", ControllerStatus),
-        listener("wheels/cmd", WheelCommand),
+        listener("controller/status", ControllerStatusMsg),
+        listener("wheels/cmd", WheelCommandMsg),
         listener("wheels/state", WheelState),
         listener("bridge/health", BridgeHealth),
     ]

@@ -162,7 +162,7 @@ def latencies(mcap: Path) -> dict[str, float]:
 
     from services.recorder import read_mcap
     from wmr import keys
-    from wmr.messages import WheelCommand, WheelState, decode
+    from wmr.messages import WheelCommandMsg, WheelState, decode
 
     states: list[float] = []
     cmds: list[float] = []
@@ -170,7 +170,7 @@ def latencies(mcap: Path) -> dict[str, float]:
         if topic == keys.key(ROBOT, "wheels/state"):
             states.append(decode(WheelState, data).stamp)
         elif topic == keys.key(ROBOT, "wheels/cmd"):
-            cmd = decode(WheelCommand, data)
+            cmd = decode(WheelCommandMsg, data)
             if cmd.reason == "track":
                 cmds.append(cmd.stamp)
     states.sort()
@@ -407,9 +407,9 @@ def test_a_crashed_controller_is_restarted_and_resumes_its_run(stack: Stack, ses
     """The restart policy (unless-stopped) on a crash: the controller's process killed with
     SIGKILL from the host, as the kernel's OOM killer would. The container restarts by itself,
     turns healthy, and the controller resumes the same run from its state volume."""
-    from wmr.messages import ControllerStatus, WheelCommand
+    from wmr.messages import ControllerStatusMsg, WheelCommandMsg
 
-    tap = Tap(session, ROBOT, {"wheels/cmd": WheelCommand, "controller/status": ControllerStatus}, time.monotonic)
+    tap = Tap(session, ROBOT, {"wheels/cmd": WheelCommandMsg, "controller/status": ControllerStatusMsg}, time.monotonic)
     t0 = start_run(session)
     try:
         wait_until(lambda: driving_since(tap, time.monotonic() - 1, t0), 30, "the robot driving")
@@ -434,9 +434,9 @@ def test_compose_kill_is_a_manual_stop_and_up_resumes_the_run(stack: Stack, sess
     so the restart policy leaves the container down (no command reaches the wheels), and
     `docker compose up -d controller` brings it back, resuming the same run. (Docker Engine
     was not available to compare; a crash restarts by itself, the test above.)"""
-    from wmr.messages import ControllerStatus, WheelCommand
+    from wmr.messages import ControllerStatusMsg, WheelCommandMsg
 
-    tap = Tap(session, ROBOT, {"wheels/cmd": WheelCommand, "controller/status": ControllerStatus}, time.monotonic)
+    tap = Tap(session, ROBOT, {"wheels/cmd": WheelCommandMsg, "controller/status": ControllerStatusMsg}, time.monotonic)
     t0 = start_run(session)
     try:
         wait_until(lambda: driving_since(tap, time.monotonic() - 1, t0), 30, "the robot driving")

@@ -24,7 +24,7 @@ import zenoh
 from services.controller.service import ControllerConfig
 from tests.test_controller_service import CIRCLE, Bot, ask, at_circle_start, service, start_circle
 from wmr import keys
-from wmr.messages import Pose, WheelCommand, WheelState, encode
+from wmr.messages import PoseMsg, WheelCommandMsg, WheelState, encode
 from wmr.trajectories import make_trajectory
 from wmr.tune import LIVE_TUNING
 
@@ -49,7 +49,7 @@ class CameraBot(Bot):
         self.outlier = False  #: the next frame is 10 cm off
         self.truth: list[tuple[float, float, float]] = []  #: (t, x, y) at every wheel tick
 
-    def _deliver(self, p: Pose) -> None:
+    def _deliver(self, p: PoseMsg) -> None:
         self.poses.append(p)
         self.session.put(k("pose"), encode(p))
 
@@ -75,7 +75,7 @@ class CameraBot(Bot):
             lost, self.lose = self.lose > 0, max(self.lose - 1, 0)
             off = 0.1 if self.outlier else 0.0
             self.outlier = False
-            p = Pose(
+            p = PoseMsg(
                 stamp=t,
                 seq=tick,
                 x=0.0 if lost else self.x + off + self.rng.gauss(0.0, NOISE_M),
@@ -102,7 +102,7 @@ def cfg(tmp_path: Path) -> ControllerConfig:
     return ControllerConfig(state_file=tmp_path / "controller.json", pose_source="test")
 
 
-def steady_steps(cmds: list[tuple[float, WheelCommand]], after: float) -> float:
+def steady_steps(cmds: list[tuple[float, WheelCommandMsg]], after: float) -> float:
     """Largest change between consecutive tracking commands sent after wall time ``after``."""
     run = [c for a, c in cmds if a > after and c.reason == "track"]
     return max((max(abs(b.right - a.right), abs(b.left - a.left)) for a, b in itertools.pairwise(run)), default=0.0)

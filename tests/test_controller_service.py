@@ -45,14 +45,14 @@ from wmr.errors import ConfigError
 from wmr.messages import (
     CommandEvent,
     CommandReply,
-    ControllerStatus,
+    ControllerStatusMsg,
     Empty,
-    Pose,
+    PoseMsg,
     Reference,
     SetGains,
     StartRequest,
     StopRequest,
-    WheelCommand,
+    WheelCommandMsg,
     WheelState,
     decode,
     encode,
@@ -94,20 +94,20 @@ class Bot:
         self.send_poses = True
         self.lose_next = False  #: send one marker_lost pose
         self.seq = 0
-        self.poses: list[Pose] = []
+        self.poses: list[PoseMsg] = []
         self.states: list[WheelState] = []
-        self.cmds: list[tuple[float, WheelCommand]] = []  #: (arrival wall time, command)
-        self.status: list[ControllerStatus] = []
+        self.cmds: list[tuple[float, WheelCommandMsg]] = []  #: (arrival wall time, command)
+        self.status: list[ControllerStatusMsg] = []
         self.refs: list[Reference] = []
         self.subs = [
             session.declare_subscriber(k("wheels/cmd"), self._on_cmd),
-            session.declare_subscriber(k("controller/status"), self._on(ControllerStatus, self.status)),
+            session.declare_subscriber(k("controller/status"), self._on(ControllerStatusMsg, self.status)),
             session.declare_subscriber(k("reference"), self._on(Reference, self.refs)),
         ]
         self.task: asyncio.Task[None] | None = None
 
     def _on_cmd(self, sample: zenoh.Sample) -> None:  # zenoh thread; list.append is atomic
-        msg = decode(WheelCommand, sample.payload.to_bytes())
+        msg = decode(WheelCommandMsg, sample.payload.to_bytes())
         self.cmd = (msg.right, msg.left)
         self.cmds.append((time.time(), msg))
 
@@ -144,7 +144,7 @@ class Bot:
             if self.send_poses:
                 lost = self.lose_next
                 self.lose_next = False
-                p = Pose(
+                p = PoseMsg(
                     stamp=time.time(),
                     seq=self.seq,
                     x=0.0 if lost else self.x,
@@ -167,13 +167,13 @@ class Bot:
         for s in self.subs:
             s.undeclare()
 
-    def cmds_after(self, t: float) -> list[WheelCommand]:
+    def cmds_after(self, t: float) -> list[WheelCommandMsg]:
         return [c for arrival, c in list(self.cmds) if arrival > t]
 
     def state_before(self, t: float) -> WheelState:
         return [s for s in self.states if s.stamp <= t][-1]
 
-    def ramp_starts_from_a_measurement(self, cmd: WheelCommand) -> bool:
+    def ramp_starts_from_a_measurement(self, cmd: WheelCommandMsg) -> bool:
         """Whether ``cmd`` (a ramp's first command) starts at one of the last wheel states sent.
 
         The controller uses the newest state it has received; the one sent just before the
@@ -252,7 +252,7 @@ async def start_circle(session: zenoh.Session, controller_name: str = "dob") -> 
     return float(reply.detail["t0"])
 
 
-def max_step(cmds: list[WheelCommand]) -> float:
+def max_step(cmds: list[WheelCommandMsg]) -> float:
     """The largest change between consecutive commands, per pose period of time passed.
 
     The ramp follows the wall clock: after a stall of a loaded machine one command covers
@@ -268,7 +268,7 @@ def max_step(cmds: list[WheelCommand]) -> float:
     )
 
 
-def tracking(cmds: list[WheelCommand]) -> list[WheelCommand]:
+def tracking(cmds: list[WheelCommandMsg]) -> list[WheelCommandMsg]:
     return [c for c in cmds if c.reason in ("track", "ramp")]
 
 
@@ -479,13 +479,13 @@ async def test_runs_have_owners_and_a_stop_for_a_replaced_run_changes_nothing(
         assert (await next_status(zenoh_client)).state == "estop"
 
 
-async def next_status(session: zenoh.Session, timeout: float = 3.0) -> ControllerStatus:
+async def next_status(session: zenoh.Session, timeout: float = 3.0) -> ControllerStatusMsg:
     """The next controller/status published after this call."""
-    got: asyncio.Queue[ControllerStatus] = asyncio.Queue()
+    got: asyncio.Queue[ControllerStatusMsg] = asyncio.Queue()
     loop = asyncio.get_running_loop()
     sub = session.declare_subscriber(
         k("controller/status"),
-        lambda s: loop.call_soon_threadsafe(got.put_nowait, decode(ControllerStatus, s.payload.to_bytes())),
+        lambda s: loop.call_soon_threadsafe(got.put_nowait, decode(ControllerStatusMsg, s.payload.to_bytes())),
     )
     try:
         await asyncio.wait_for(got.get(), timeout)  # may have been made before the command's reply
@@ -624,9 +624,9 @@ async def test_stopped_run_and_corrupt_state_file_start_idle(
 ) -> None:
     assert cfg.state_file is not None
     cfg.state_file.write_bytes(b"\x00{not json")
-    seen: list[ControllerStatus] = []
+    seen: list[ControllerStatusMsg] = []
     sub = zenoh_client.declare_subscriber(
-        k("controller/status"), lambda s: seen.append(decode(ControllerStatus, s.payload.to_bytes()))
+        k("controller/status"), lambda s: seen.append(decode(ControllerStatusMsg, s.payload.to_bytes()))
     )
     async with service(zenoh_router, zenoh_client, cfg):
         await asyncio.sleep(0.3)

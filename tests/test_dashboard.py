@@ -27,11 +27,11 @@ from wmr import keys
 from wmr.errors import ConfigError
 from wmr.messages import (
     CommandReply,
-    ControllerStatus,
+    ControllerStatusMsg,
     Empty,
-    Pose,
+    PoseMsg,
     SimTruth,
-    WheelCommand,
+    WheelCommandMsg,
     WheelState,
     decode,
     encode,
@@ -40,7 +40,7 @@ from wmr.metrics import compute_metrics
 from wmr.model import slip_disturbance, tracking_error
 from wmr.sim import COLUMNS, RunResult
 from wmr.trajectories import make_trajectory
-from wmr.types import Pose as CorePose
+from wmr.types import Pose
 
 # --- pure state -------------------------------------------------------------------------------
 
@@ -97,15 +97,15 @@ def test_rates() -> None:
     s = DashboardState()
     t0 = 1_000_000.0
     for k in range(90):
-        s.on_pose(Pose(stamp=t0 + k / 30.0, seq=k, x=0.1 * k))
+        s.on_pose(PoseMsg(stamp=t0 + k / 30.0, seq=k, x=0.1 * k))
     assert s.current_pose_rate(t0 + 89 / 30.0 + 1e-6) == pytest.approx(30.0, abs=1.0)
     last = s.pose_rate.last()
     assert last is not None and last[1] == pytest.approx(30.0, rel=1e-6)
     # The latency is the camera's, as the controller measured it from the stamps: with its
     # estimator a command answers no pose (it is for the instant it was made).
-    s.on_cmd(WheelCommand(stamp=t0 + 3.02, right=1.0, left=1.0, pose_stamp=t0 + 3.02))
+    s.on_cmd(WheelCommandMsg(stamp=t0 + 3.02, right=1.0, left=1.0, pose_stamp=t0 + 3.02))
     assert s.latency.last() is None
-    s.on_status(ControllerStatus(stamp=t0 + 3.02, state="running", estimator="ekf", pose_latency=0.066))
+    s.on_status(ControllerStatusMsg(stamp=t0 + 3.02, state="running", estimator="ekf", pose_latency=0.066))
     lat = s.latency.last()
     assert lat is not None and lat[1] == pytest.approx(66.0)
 
@@ -139,17 +139,19 @@ def test_state_follows_a_run_and_computes_the_true_disturbance() -> None:
     run = s.set_run({"t0": t0, "trajectory": traj.params(), "controller": {"name": "dob", "lambda1": 2.0}})
     assert run.period == pytest.approx(2 * math.pi / 0.2)
     assert run.path.shape == (400, 2) and run.path[:, 0].max() == pytest.approx(1.0, abs=1e-3)
-    s.on_status(ControllerStatus(stamp=t0 + 1.0, state="running", trajectory="eight", t_run=0.99, pose_stamp=t0 + 0.99))
+    s.on_status(
+        ControllerStatusMsg(stamp=t0 + 1.0, state="running", trajectory="eight", t_run=0.99, pose_stamp=t0 + 0.99)
+    )
     assert s.run is run, "the status of our own run keeps its parameters"
     tr = SimTruth(stamp=t0 + 1.0, t_sim=1.0, x=0.1, y=0.05, theta=0.3, right=1.0, left=2.0,
                   gamma_dot_right=0.01, gamma_dot_left=-0.02, eta_dot=0.005)  # fmt: skip
     s.on_truth(tr)
-    te1, te2, _, _ = tracking_error(CorePose(tr.x, tr.y, tr.theta), traj.sample(1.0))
+    te1, te2, _, _ = tracking_error(Pose(tr.x, tr.y, tr.theta), traj.sample(1.0))
     want = slip_disturbance(te1, te2, 0.01, -0.02, 0.005, s.robot.b)
     last = s.d_true.last()
     assert last is not None and last[1:].tolist() == pytest.approx(list(want))
     # A run started elsewhere: t0 from its status, path from the reference trace.
-    s.on_status(ControllerStatus(stamp=t0 + 50, state="running", trajectory="circle", t_run=3.0, pose_stamp=t0 + 49))
+    s.on_status(ControllerStatusMsg(stamp=t0 + 50, state="running", trajectory="circle", t_run=3.0, pose_stamp=t0 + 49))
     assert s.run is not run and s.run is not None and s.run.t0 == pytest.approx(t0 + 46) and s.run.traj is None
 
 
@@ -158,11 +160,13 @@ def test_charts_share_one_time_axis() -> None:
     now = 3_000_000.0
     for k in range(300):
         t = now - 10 + k / 30
-        s.on_status(ControllerStatus(stamp=t, state="running", e1=0.001 * k, e2=-0.001, slip_v=-0.002, slip_lat=0.001))
+        s.on_status(
+            ControllerStatusMsg(stamp=t, state="running", e1=0.001 * k, e2=-0.001, slip_v=-0.002, slip_lat=0.001)
+        )
         s.on_truth(SimTruth(stamp=t, t_sim=t - now + 10, x=0.0, y=0.0, theta=0.0, right=1.0, left=1.0,
                             gamma_dot_right=-0.004, gamma_dot_left=-0.002, eta_dot=0.001))  # fmt: skip
-        s.on_cmd(WheelCommand(stamp=t, right=1.0, left=2.0, pose_stamp=t - 0.01))
-        s.on_pose(Pose(stamp=t - 0.01, x=0.01 * k))
+        s.on_cmd(WheelCommandMsg(stamp=t, right=1.0, left=2.0, pose_stamp=t - 0.01))
+        s.on_pose(PoseMsg(stamp=t - 0.01, x=0.01 * k))
     for k in range(1000):
         s.on_wheels(WheelState(stamp=now - 10 + k / 100, right=1.0, left=2.0))
     charts = s.charts(now, 20.0, 200)
@@ -235,7 +239,7 @@ def test_scene_skips_still_nodes_and_holds_after_a_command(tmp_path: Any) -> Non
         s, t = dash.state, time.time() - 10.0  # frames in the past, then the hold from now
 
         def frame_with_pose(at: float, x: float, theta: float = 0.1) -> None:
-            s.on_pose(Pose(stamp=at, x=x, y=0.2, theta=theta))
+            s.on_pose(PoseMsg(stamp=at, x=x, y=0.2, theta=theta))
             ui.render(at)
 
         frame_with_pose(t, 0.5)
@@ -257,7 +261,7 @@ def test_scene_skips_still_nodes_and_holds_after_a_command(tmp_path: Any) -> Non
         assert ui.robot.position[0] == pytest.approx(0.7), "and the scene catches up after"
         assert ui.frame == frame + 2
 
-        s.on_status(ControllerStatus(stamp=held, state="estop", reason="e-stop from the dashboard"))
+        s.on_status(ControllerStatusMsg(stamp=held, state="estop", reason="e-stop from the dashboard"))
         dash.refuse("controller/start", "emergency stop is active")
         ui.render_status(held + 0.02)
         assert ui.frame == frame + 2, "a push is not a frame"
@@ -322,9 +326,9 @@ async def test_zenoh_wiring_with_fake_services(zenoh_router: str, zenoh_client: 
 
         t = time.time()
         for i in range(20):
-            pubs["pose"].put(encode(Pose(stamp=t + i / 30, seq=i, x=0.5 + 0.01 * i, y=0.2, theta=0.1)))
-            pubs["controller/status"].put(encode(ControllerStatus(stamp=t + i / 30, state="idle", e1=0.002)))
-            pubs["wheels/cmd"].put(encode(WheelCommand(stamp=t + i / 30, right=0.5, left=-0.5)))
+            pubs["pose"].put(encode(PoseMsg(stamp=t + i / 30, seq=i, x=0.5 + 0.01 * i, y=0.2, theta=0.1)))
+            pubs["controller/status"].put(encode(ControllerStatusMsg(stamp=t + i / 30, state="idle", e1=0.002)))
+            pubs["wheels/cmd"].put(encode(WheelCommandMsg(stamp=t + i / 30, right=0.5, left=-0.5)))
         pubs["sim/truth"].put(encode(SimTruth(stamp=t, t_sim=0.0, x=0.51, y=0.2, theta=0.1, right=0.0, left=0.0)))
         pubs["pose"].put(b'{"stamp": "not a number"}')  # counted as rejected, never shown
         await wait_for(lambda: len(dash.state.poses) == 20 and len(dash.state.cmds) == 20, 5, "samples")
@@ -441,17 +445,17 @@ def decode_start(payload: bytes) -> dict[str, Any]:
 
 def test_a_replys_state_shows_until_a_newer_status_arrives() -> None:
     from dashboard.state import REPLY_STATE_S, DashboardState
-    from wmr.messages import CommandReply, ControllerStatus
+    from wmr.messages import CommandReply, ControllerStatusMsg
 
     s = DashboardState()
-    s.on_status(ControllerStatus(stamp=100.0, seq=1, state="idle"))
+    s.on_status(ControllerStatusMsg(stamp=100.0, seq=1, state="idle"))
     assert s.controller_state(100.1) == "idle"
     s.note_reply("controller/start", CommandReply(ok=True, detail={"state": "running"}), now=100.2)
     assert s.controller_state(100.3) == "running"  # before the controller's next status
     s.note_reply("sim/reset", CommandReply(ok=True, detail={}), now=100.25)  # not the controller's
     assert s.controller_state(100.3) == "running"
     assert s.controller_state(100.2 + REPLY_STATE_S + 0.1) == "idle"  # a reply stands in briefly only
-    s.on_status(ControllerStatus(stamp=100.4, seq=2, state="running"))
+    s.on_status(ControllerStatusMsg(stamp=100.4, seq=2, state="running"))
     s.note_reply("controller/start", CommandReply(ok=False, error="no"), now=100.5)
     assert s.controller_state(100.6) == "running"  # a refused command changes nothing
 

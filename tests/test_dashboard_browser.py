@@ -32,7 +32,7 @@ from conftest import Tap, free_port, service_alive, stop_process, wait_until
 from dashboard.chromium import CHROMIUM, have_chromium, launch_chromium
 from services.runtime import query_sync
 from wmr import keys
-from wmr.messages import StartRequest, WheelCommand
+from wmr.messages import StartRequest, WheelCommandMsg
 
 ROBOT = "dashtest"
 REPO = Path(__file__).resolve().parents[1]
@@ -135,7 +135,7 @@ ERROR_CHART_JS = """() => {
 def test_dashboard_drives_the_stack_from_the_browser(dashboard_stack: dict[str, Any]) -> None:
     sync_playwright = playwright_sync.sync_playwright
     tmp_path: Path = dashboard_stack["dir"]
-    tap = Tap(dashboard_stack["session"], ROBOT, {"wheels/cmd": WheelCommand}, time.monotonic)
+    tap = Tap(dashboard_stack["session"], ROBOT, {"wheels/cmd": WheelCommandMsg}, time.monotonic)
     with sync_playwright() as pw:
         browser = launch_chromium(pw)
         try:

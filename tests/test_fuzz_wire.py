@@ -38,9 +38,9 @@ SERVICES = ("simulator", "motor_bridge", "controller", "camera-sim", "vision", "
 
 #: what the services subscribe to (grep `subscribe(`) and answer (grep `queryable(`), with types
 SUBSCRIBED: dict[str, type[m.Message] | None] = {
-    "wheels/cmd": m.WheelCommand,  # motor_bridge (the simulator too, without --serial)
+    "wheels/cmd": m.WheelCommandMsg,  # motor_bridge (the simulator too, without --serial)
     "wheels/state": m.WheelState,  # controller
-    "pose": m.Pose,  # controller
+    "pose": m.PoseMsg,  # controller
     "sim/truth": m.SimTruth,  # camera-sim
     "camera/frame": None,  # vision (a JSON header line + image bytes)
 }
@@ -426,8 +426,8 @@ def test_every_query_is_answered_even_when_its_handler_fails(zenoh_router: str, 
         # a publisher never sends what the receivers' schema refuses: dropped and counted
         node = nodes[0]
         put = node.publisher("pose")
-        put(m.Pose(stamp=time.time(), x=1e9))
-        put(m.Pose(stamp=time.time(), x=math.nan))
+        put(m.PoseMsg(stamp=time.time(), x=1e9))
+        put(m.PoseMsg(stamp=time.time(), x=math.nan))
         assert node.unsent[keys.key(ROBOT, "pose")] == 2
     finally:
         stop_loop[0]()

@@ -18,11 +18,13 @@ from wmr.keys import KEYS, key, markdown
 ROOT = Path(__file__).resolve().parents[1]
 
 SAMPLES: dict[type[m.Message], m.Message] = {
-    m.Pose: m.Pose(stamp=1.7e9, seq=3, x=0.5, y=-0.25, theta=1.0, quality=0.9, source="sim-camera"),
-    m.WheelCommand: m.WheelCommand(stamp=1.7e9, seq=1, right=2.0, left=-1.5, pose_stamp=1.7e9 - 0.03, reason="track"),
+    m.PoseMsg: m.PoseMsg(stamp=1.7e9, seq=3, x=0.5, y=-0.25, theta=1.0, quality=0.9, source="sim-camera"),
+    m.WheelCommandMsg: m.WheelCommandMsg(
+        stamp=1.7e9, seq=1, right=2.0, left=-1.5, pose_stamp=1.7e9 - 0.03, reason="track"
+    ),
     m.WheelState: m.WheelState(stamp=1.7e9, right=1.9, left=1.4, angle_right=12.0, setpoint_right=2.0),
     m.Reference: m.Reference(stamp=1.7e9, t_run=3.0, x=1.0, y=0.0, vx=0.0, vy=0.1, trajectory="circle"),
-    m.ControllerStatus: m.ControllerStatus(stamp=1.7e9, state="running", e1=0.01, e2=-0.002, dhat1=0.02),
+    m.ControllerStatusMsg: m.ControllerStatusMsg(stamp=1.7e9, state="running", e1=0.01, e2=-0.002, dhat1=0.02),
     m.CameraStats: m.CameraStats(stamp=1.7e9, poses=150, rate_hz=30.0, latency=0.034, static=True, noise_m=2e-4),
     m.SimTruth: m.SimTruth(stamp=1.7e9, t_sim=3.0, x=1.0, y=0.1, theta=0.2, right=1.0, left=1.1),
     m.BridgeHealth: m.BridgeHealth(stamp=1.7e9, port="/dev/ttyACM0", state="connected", rtt_ms=0.4, reconnects=1),
@@ -66,11 +68,11 @@ def test_schema_describes_every_field(kind: type[m.Message]) -> None:
 
 
 def test_units_are_in_the_schema() -> None:
-    props = m.schema(m.Pose)["$defs"]["Pose"]["properties"]
+    props = m.schema(m.PoseMsg)["$defs"]["PoseMsg"]["properties"]
     assert props["x"]["description"] == "m"
     assert props["theta"]["description"] == "rad"
     assert "epoch" in props["stamp"]["description"]
-    assert m.schema(m.WheelCommand)["$defs"]["WheelCommand"]["properties"]["right"]["description"] == "rad/s"
+    assert m.schema(m.WheelCommandMsg)["$defs"]["WheelCommandMsg"]["properties"]["right"]["description"] == "rad/s"
 
 
 @pytest.mark.parametrize(
@@ -89,15 +91,15 @@ def test_units_are_in_the_schema() -> None:
 )
 def test_bad_payloads_are_rejected_with_a_reason(payload: bytes) -> None:
     with pytest.raises((msgspec.DecodeError, msgspec.ValidationError)) as info:
-        m.decode(m.Pose, payload)
+        m.decode(m.PoseMsg, payload)
     assert str(info.value)
 
 
 def test_non_finite_values_are_refused_at_the_sender() -> None:
-    with pytest.raises(ValueError, match=r"Pose\.x"):
-        m.encode(m.Pose(stamp=1.0, x=math.nan))
-    with pytest.raises(ValueError, match=r"WheelCommand\.right"):
-        m.encode(m.WheelCommand(stamp=1.0, right=math.inf))
+    with pytest.raises(ValueError, match=r"PoseMsg\.x"):
+        m.encode(m.PoseMsg(stamp=1.0, x=math.nan))
+    with pytest.raises(ValueError, match=r"WheelCommandMsg\.right"):
+        m.encode(m.WheelCommandMsg(stamp=1.0, right=math.inf))
 
 
 def test_key_table_is_consistent() -> None:
@@ -136,11 +138,11 @@ def test_wmr_keys_prints_every_key() -> None:
         (m.StartRequest, b'{"duration_s": 1e308}', ["StartRequest.duration_s", "range 0 .. 86400 s"]),
         (m.StartRequest, b'{"replace": 1}', ["StartRequest.replace", "Expected `bool`, got `int`"]),
         (m.StartRequest, b'{"trajectory": "' + b"x" * 300 + b'"}', ["StartRequest.trajectory", "256 characters"]),
-        (m.WheelCommand, b'{"stamp": 1, "right": 101}', ["WheelCommand.right", "range -100 .. 100 rad/s"]),
+        (m.WheelCommandMsg, b'{"stamp": 1, "right": 101}', ["WheelCommandMsg.right", "range -100 .. 100 rad/s"]),
         (m.WheelState, b'{"stamp": 1, "voltage_left": 1e9}', ["WheelState.voltage_left", "range -48 .. 48 V"]),
-        (m.Pose, b'{"stamp": 1e300}', ["Pose.stamp", "epoch"]),
-        (m.Pose, b'{"stamp": 1, "x": true}', ["Pose.x", "got `bool`", "m)"]),
-        (m.Pose, b'{"stamp": 1, "seq": -1}', ["Pose.seq", ">= 0"]),
+        (m.PoseMsg, b'{"stamp": 1e300}', ["PoseMsg.stamp", "epoch"]),
+        (m.PoseMsg, b'{"stamp": 1, "x": true}', ["PoseMsg.x", "got `bool`", "m)"]),
+        (m.PoseMsg, b'{"stamp": 1, "seq": -1}', ["PoseMsg.seq", ">= 0"]),
         (
             m.SetGains,
             b'{"params": {' + b",".join(b'"k%d": 1' % i for i in range(65)) + b"}}",

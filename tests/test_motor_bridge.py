@@ -23,11 +23,11 @@ from wmr import keys
 from wmr import protocol as p
 from wmr.messages import (
     BridgeHealth,
-    ControllerStatus,
+    ControllerStatusMsg,
     Empty,
     StartRequest,
     UnplugSerial,
-    WheelCommand,
+    WheelCommandMsg,
     WheelState,
     encode,
 )
@@ -230,8 +230,8 @@ def stop(proc: subprocess.Popen[bytes]) -> None:
 
 
 def tap_of(session: zenoh.Session) -> Tap:
-    kinds = {"wheels/state": WheelState, "bridge/health": BridgeHealth, "wheels/cmd": WheelCommand,
-             "controller/status": ControllerStatus}  # fmt: skip
+    kinds = {"wheels/state": WheelState, "bridge/health": BridgeHealth, "wheels/cmd": WheelCommandMsg,
+             "controller/status": ControllerStatusMsg}  # fmt: skip
     return Tap(session, ROBOT, kinds, time.time)
 
 
@@ -245,7 +245,7 @@ def test_bridge_limits_times_out_watches_the_controller_and_reports_health(
     pub = zenoh_client.declare_publisher(keys.key(ROBOT, "wheels/cmd"))
 
     def send(right: float, left: float, reason: str = "track") -> float:
-        pub.put(encode(WheelCommand(stamp=time.time(), right=right, left=left, reason=reason)))
+        pub.put(encode(WheelCommandMsg(stamp=time.time(), right=right, left=left, reason=reason)))
         return time.time()
 
     try:
@@ -286,7 +286,7 @@ def test_bridge_limits_times_out_watches_the_controller_and_reports_health(
 # --- the whole hardware path: controller -> bridge -> pty -> emulated MCU -> simulated motors --
 
 
-def e_norm(st: ControllerStatus) -> float:
+def e_norm(st: ControllerStatusMsg) -> float:
     return math.hypot(st.e1, st.e2)
 
 
@@ -430,7 +430,7 @@ def _paced(pub: Any, n: int, seconds: float, value: float) -> float:
             delay = start + seconds * i / n - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-        pub.put(encode(WheelCommand(stamp=time.time(), seq=i, right=value, left=-value, reason="track")))
+        pub.put(encode(WheelCommandMsg(stamp=time.time(), seq=i, right=value, left=-value, reason="track")))
     return time.monotonic()
 
 

@@ -21,7 +21,7 @@ from services import recorder
 from services.recorder import MCAP_MAGIC, Recorder, read_mcap, recover
 from services.runtime import Node, ZenohSettings, zenoh_config
 from wmr.errors import ConfigError
-from wmr.messages import ControllerStatus, Message, Pose, WheelState, decode, encode
+from wmr.messages import ControllerStatusMsg, Message, PoseMsg, WheelState, decode, encode
 
 
 def open_session(endpoint: str) -> zenoh.Session:
@@ -56,11 +56,11 @@ def ns(stamp: float) -> int:
 
 def make_message(kind: type[Message], i: int) -> Message:
     t = time.time()
-    if kind is Pose:
-        return Pose(stamp=t, seq=i, x=0.01 * i, y=-0.02 * i, theta=0.1, source="test")
+    if kind is PoseMsg:
+        return PoseMsg(stamp=t, seq=i, x=0.01 * i, y=-0.02 * i, theta=0.1, source="test")
     if kind is WheelState:
         return WheelState(stamp=t, seq=i, right=1.0 + i, left=2.0, command_source="command")
-    return ControllerStatus(stamp=t, seq=i, state="running", e1=0.001 * i)
+    return ControllerStatusMsg(stamp=t, seq=i, state="running", e1=0.001 * i)
 
 
 async def test_recorder_channels_schemas_payloads_and_stamps(
@@ -68,9 +68,9 @@ async def test_recorder_channels_schemas_payloads_and_stamps(
 ) -> None:
     path = tmp_path / "run.mcap"
     typed: dict[str, type[Message]] = {
-        "wmr/t1/pose": Pose,
+        "wmr/t1/pose": PoseMsg,
         "wmr/t1/wheels/state": WheelState,
-        "wmr/t1/controller/status": ControllerStatus,
+        "wmr/t1/controller/status": ControllerStatusMsg,
     }
     session = open_session(zenoh_router)
     try:
@@ -93,7 +93,7 @@ async def test_recorder_channels_schemas_payloads_and_stamps(
                 put("wmr/t1/custom/probe", json.dumps({"stamp": time.time(), "n": i}).encode())
             if i % 10 == 0:
                 put("wmr/t1/notes", json.dumps({"text": f"note {i}"}).encode())
-                put("wmr/other/pose", encode(make_message(Pose, i)))  # another robot: not recorded
+                put("wmr/other/pose", encode(make_message(PoseMsg, i)))  # another robot: not recorded
             if i % 20 == 0:
                 await asyncio.sleep(0.01)
         expected = sum(len(v) for k, v in sent.items() if "/t1/" in k)
@@ -146,11 +146,11 @@ def sorted_by_file(path: Path) -> list[tuple[str, int, bytes]]:
 
 def test_read_mcap_stops_cleanly_at_any_cut_and_rejects_damage(tmp_path: Path) -> None:
     path = tmp_path / "w.mcap"
-    payloads = [encode(Pose(stamp=1.0 + i, seq=i, source="cut-test")) for i in range(60)]
+    payloads = [encode(PoseMsg(stamp=1.0 + i, seq=i, source="cut-test")) for i in range(60)]
     with path.open("wb") as f:
         w = Writer(f, compression=CompressionType.NONE)
         w.start()
-        ch = w.register_channel("wmr/x/pose", "json", w.register_schema("Pose", "jsonschema", b"{}"))
+        ch = w.register_channel("wmr/x/pose", "json", w.register_schema("PoseMsg", "jsonschema", b"{}"))
         for i, p in enumerate(payloads):
             w.add_message(ch, log_time=i, data=p, publish_time=i)
             if i % 10 == 9:
@@ -206,7 +206,7 @@ def test_exceptions_still_finish_the_file(zenoh_client: Any, tmp_path: Path) -> 
     with pytest.raises(RuntimeError, match="boom"), Recorder(path, "ex") as rec:
         rec.attach(zenoh_client)  # the session's own puts reach its own subscribers
         for i in range(20):
-            zenoh_client.put("wmr/ex/pose", encode(Pose(stamp=1.0 + i, seq=i)))
+            zenoh_client.put("wmr/ex/pose", encode(PoseMsg(stamp=1.0 + i, seq=i)))
         wait_for(lambda: rec.messages == 20, what="20 messages recorded")
         raise RuntimeError("boom")
     with path.open("rb") as f:
@@ -227,7 +227,7 @@ def test_exceptions_still_finish_the_file(zenoh_client: Any, tmp_path: Path) -> 
     rec._writer.add_message = failing_add  # type: ignore[method-assign]
     rec.attach(zenoh_client)
     for i in range(20):
-        zenoh_client.put("wmr/ex/pose", encode(Pose(stamp=1.0 + i, seq=i)))
+        zenoh_client.put("wmr/ex/pose", encode(PoseMsg(stamp=1.0 + i, seq=i)))
     wait_for(lambda: rec.error is not None, what="the writer to fail")
     with pytest.raises(OSError, match="No space"):
         rec.close()
@@ -253,7 +253,7 @@ def test_the_file_is_a_complete_mcap_after_every_sync(
         seen = 0
         for round_ in range(5):
             for i in range(20):
-                zenoh_client.put("wmr/sy/pose", encode(Pose(stamp=1.0 + i, seq=20 * round_ + i, source="x" * 100)))
+                zenoh_client.put("wmr/sy/pose", encode(PoseMsg(stamp=1.0 + i, seq=20 * round_ + i, source="x" * 100)))
             want = 20 * (round_ + 1)
             wait_for(lambda: rec.messages == want, what=f"{want} messages recorded")  # noqa: B023 - called at once
             time.sleep(0.2)  # a few syncs
@@ -262,7 +262,7 @@ def test_the_file_is_a_complete_mcap_after_every_sync(
             with snapshot.open("rb") as f:
                 reader = make_reader(f)
                 assert reader.get_summary() is None
-                seqs = [decode(Pose, m.data).seq for _, _, m in reader.iter_messages()]
+                seqs = [decode(PoseMsg, m.data).seq for _, _, m in reader.iter_messages()]
             assert seqs == list(range(len(seqs))) and seen < len(seqs) <= want, (seqs, want)
             assert by_size or len(seqs) == want
             seen = len(seqs)
@@ -297,7 +297,7 @@ def test_kill_9_loses_at_most_the_last_second(
         sent: list[tuple[float, bytes]] = []
         t0 = time.monotonic()
         while time.monotonic() - t0 < 2.5:
-            payload = encode(Pose(stamp=time.time(), seq=len(sent)))
+            payload = encode(PoseMsg(stamp=time.time(), seq=len(sent)))
             pub.put(payload)
             sent.append((time.monotonic(), payload))
             time.sleep(0.005)
@@ -330,7 +330,7 @@ def test_kill_9_loses_at_most_the_last_second(
         summary = reader.get_summary()
         assert summary is not None and summary.statistics is not None
         assert summary.statistics.message_count == len(got) and summary.chunk_indexes
-        assert {s.name for s in summary.schemas.values()} == {"Pose"}
+        assert {s.name for s in summary.schemas.values()} == {"PoseMsg"}
         assert [m.data for _, _, m in reader.iter_messages()] == got
         assert {md.name for md in reader.iter_metadata()} == {"wmr"}
 
@@ -344,7 +344,7 @@ def test_ctrl_c_and_duration_finish_the_file(
         pose, custom = publisher(zenoh_client, "wmr/intr/pose"), publisher(zenoh_client, "wmr/intr/custom")
         wait_for(lambda: matched(pose), proc=proc, what="wmr record to subscribe")
         for i in range(50):
-            pose.put(encode(Pose(stamp=time.time(), seq=i)))
+            pose.put(encode(PoseMsg(stamp=time.time(), seq=i)))
             if i < 20:
                 custom.put(b'{"anything": [1, 2, 3]}')
         time.sleep(0.5)
@@ -381,7 +381,9 @@ def test_replay_republishes_in_order_at_speed(zenoh_router: str, zenoh_client: A
         order: list[tuple[str, bytes]] = []
         for i in range(40):
             key = "custom/x" if i % 5 == 4 else ("pose" if i % 2 else "wheels/state")
-            payload = b'{"i": %d}' % i if key == "custom/x" else encode(make_message(Pose if i % 2 else WheelState, i))
+            payload = (
+                b'{"i": %d}' % i if key == "custom/x" else encode(make_message(PoseMsg if i % 2 else WheelState, i))
+            )
             pubs[key].put(payload)
             order.append((key, payload))
             time.sleep(0.025)

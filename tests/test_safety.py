@@ -28,13 +28,13 @@ from services.runtime import ZenohSettings, query_sync, zenoh_config
 from wmr import keys
 from wmr.messages import (
     BridgeHealth,
-    ControllerStatus,
-    Pose,
+    ControllerStatusMsg,
+    PoseMsg,
     ResetPose,
     SimTruth,
     StartRequest,
     StopRequest,
-    WheelCommand,
+    WheelCommandMsg,
     decode,
     encode,
 )
@@ -89,11 +89,11 @@ def stack(tmp_path: Path) -> Iterator[dict[str, Any]]:
 
 def tap(session: zenoh.Session) -> Tap:
     kinds = {
-        "controller/status": ControllerStatus,
-        "wheels/cmd": WheelCommand,
+        "controller/status": ControllerStatusMsg,
+        "wheels/cmd": WheelCommandMsg,
         "sim/truth": SimTruth,
         "bridge/health": BridgeHealth,
-        "pose": Pose,
+        "pose": PoseMsg,
     }
     return Tap(session, ROBOT, kinds, time.monotonic)
 
@@ -127,7 +127,7 @@ def test_forged_poses_never_steer_the_robot(stack: dict[str, Any]) -> None:
 
     def forge(stamp_offset: float, source: str, seq: int) -> None:
         nonlocal sent
-        forger.put(encode(Pose(stamp=time.time() + stamp_offset, seq=seq, x=3.0, y=3.0, source=source)))
+        forger.put(encode(PoseMsg(stamp=time.time() + stamp_offset, seq=seq, x=3.0, y=3.0, source=source)))
         sent += 1
 
     for offset in (0.0, 0.5, -5.0):  # 2 s of each at 30 Hz
@@ -192,7 +192,7 @@ def test_a_pose_flood_changes_nothing_on_the_serial_link(stack: dict[str, Any]) 
     # stamp (the flood a confused second tracker would make), so it passes every check but the rate.
     while (n := seq - 10**8) < 20_000:
         now = newest[-1]
-        flooder.put(encode(Pose(stamp=now.stamp, seq=seq, x=now.x, y=now.y, theta=now.theta, source="sim-camera")))
+        flooder.put(encode(PoseMsg(stamp=now.stamp, seq=seq, x=now.x, y=now.y, theta=now.theta, source="sim-camera")))
         seq += 1
         if n % 100 == 0:
             del newest[:-1]

@@ -32,18 +32,18 @@ from wmr.disturbances import REALISTIC
 from wmr.errors import ConfigError
 from wmr.messages import (
     Message,
-    Pose,
+    PoseMsg,
     ResetPose,
     SetDisturbance,
     SetPayload,
     SimTruth,
-    WheelCommand,
+    WheelCommandMsg,
     WheelState,
     decode,
     encode,
 )
 from wmr.model import initial_state
-from wmr.types import Pose as PlantPose
+from wmr.types import Pose
 
 ROBOT = "t"
 
@@ -109,7 +109,7 @@ class Driver:
         self.last_sent = 0.0
 
     def send(self) -> None:
-        self.pub.put(encode(WheelCommand(stamp=time.time(), right=self.right, left=self.left)))
+        self.pub.put(encode(WheelCommandMsg(stamp=time.time(), right=self.right, left=self.left)))
         self.last_sent = time.time()
 
     async def _loop(self) -> None:
@@ -194,7 +194,7 @@ def test_help_lists_every_flag_with_its_default() -> None:
 
 @pytest.mark.parametrize("latency", [0.0, 0.1])
 async def test_poses_at_camera_rate_stamped_at_capture(zenoh_router: str, zenoh_client: Any, latency: float) -> None:
-    poses = Inbox(zenoh_client, "pose", Pose)
+    poses = Inbox(zenoh_client, "pose", PoseMsg)
     async with running(zenoh_router, zenoh_client, pose_latency_s=latency, pose_noise_m=0.005, seed=3):
         await poses.wait(timeout=3.0)
         t0 = time.time()
@@ -457,7 +457,7 @@ def test_plant_diverged_is_logged_at_most_once_a_second(caplog: pytest.LogCaptur
     sim = svc.Simulator.__new__(svc.Simulator)  # only what _diverged touches
     sim.diverged, sim._diverged_logged = 0, -math.inf
     sim.profile = svc.BUILTIN_PROFILES["none"]
-    sim.state = initial_state(PlantPose(0.0, 0.0, 0.0))
+    sim.state = initial_state(Pose(0.0, 0.0, 0.0))
     sim._zero = lambda source: None  # type: ignore[method-assign]
     caplog.set_level(logging.ERROR)
     t0 = time.monotonic()

@@ -20,7 +20,7 @@ from conftest import Tap, free_port, service_alive, spawn_wmr, stop_process, wai
 
 from services.runtime import ZenohSettings, query_sync, zenoh_config
 from wmr import keys
-from wmr.messages import ControllerStatus, Empty, StartRequest, WheelCommand, WheelState
+from wmr.messages import ControllerStatusMsg, Empty, StartRequest, WheelCommandMsg, WheelState
 
 ROBOT = "stack"
 # Wall-clock sensitive: `make test` runs these alone, after the parallel part.
@@ -32,7 +32,7 @@ def spawn(*args: str, log: Path) -> subprocess.Popen[bytes]:
 
 
 def tap_of(session: zenoh.Session) -> Tap:
-    kinds = {"wheels/state": WheelState, "wheels/cmd": WheelCommand, "controller/status": ControllerStatus}
+    kinds = {"wheels/state": WheelState, "wheels/cmd": WheelCommandMsg, "controller/status": ControllerStatusMsg}
     return Tap(session, ROBOT, kinds, time.monotonic)
 
 
@@ -354,8 +354,8 @@ def test_unknown_commands_are_refused_by_name(stack: dict[str, Any]) -> None:
 def test_run_events_count_deadman_trips_and_see_a_replaced_run() -> None:
     from services.live_experiment import run_events
 
-    def st(stamp: float, state: str, t_run: float) -> ControllerStatus:
-        return ControllerStatus(stamp=stamp, state=state, t_run=t_run)
+    def st(stamp: float, state: str, t_run: float) -> ControllerStatusMsg:
+        return ControllerStatusMsg(stamp=stamp, state=state, t_run=t_run)
 
     ours = [st(9.0, "idle", 0.0), st(10.0, "running", 0.0), st(11.0, "running", 1.0), st(11.3, "deadman", 1.3),
             st(11.5, "running", 1.5), st(12.0, "deadman", 2.0), st(12.1, "deadman", 2.1),

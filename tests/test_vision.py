@@ -503,7 +503,7 @@ def test_save_camera_is_atomic_and_refuses_an_unwritable_path(tmp_path: Path) ->
 def test_a_non_finite_pose_is_lost_never_published_or_written(monkeypatch: pytest.MonkeyPatch) -> None:
     import wmr.vision.tracker as tracker_mod
     from services.vision.service import Service, _csv_row
-    from wmr.messages import Pose, decode
+    from wmr.messages import PoseMsg, decode
 
     cam = default_camera(640, 480)
     img = SceneRenderer(cam, SceneConfig(), seed=0).render([(0.1, 0.1, 0.0)])
@@ -520,7 +520,7 @@ def test_a_non_finite_pose_is_lost_never_published_or_written(monkeypatch: pytes
     svc = Service(None, None, None)  # type: ignore[arg-type]
     svc.put = sent.append
     svc.publish(bad)
-    pose = decode(Pose, sent[0])
+    pose = decode(PoseMsg, sent[0])
     assert pose.marker_lost and pose.quality == 0 and math.isfinite(pose.x)
 
 

@@ -18,7 +18,7 @@ from conftest import free_port, wait_until
 
 from services.runtime import ZenohSettings, zenoh_config
 from wmr import keys
-from wmr.messages import CommandReply, Empty, Pose, WheelCommand, decode, encode
+from wmr.messages import CommandReply, Empty, PoseMsg, WheelCommandMsg, decode, encode
 
 ROOT = Path(__file__).resolve().parents[1]
 ACL = ROOT / "docker" / "zenoh" / "router-acl.json5"
@@ -90,30 +90,30 @@ def test_only_the_right_user_publishes_pose_and_wheels_cmd_and_asks_commands(
             s[user].put(keys.key(ROBOT, suffix), data)
 
         # the rightful publishers get through (this also shows the subscriptions are in place)
-        good_pose = encode(Pose(stamp=time.time(), x=1.0, source="vision"))
-        good_cmd = encode(WheelCommand(stamp=time.time(), right=1.0, left=1.0))
+        good_pose = encode(PoseMsg(stamp=time.time(), x=1.0, source="vision"))
+        good_cmd = encode(WheelCommandMsg(stamp=time.time(), right=1.0, left=1.0))
         wait_until(lambda: put("vision", "pose", good_pose) or poses.has(good_pose), 10, "vision's pose")
         wait_until(lambda: put("controller", "wheels/cmd", good_cmd) or cmds.has(good_cmd), 10, "controller's command")
         # a forged pose and wheel command from every other user: none arrives
         forged: list[tuple[str, bytes]] = []
         for user in ("controller", "dashboard", "cli", "recorder", "motor_bridge"):
-            data = encode(Pose(stamp=time.time(), x=3.0, y=3.0, source=f"forged by {user}"))
+            data = encode(PoseMsg(stamp=time.time(), x=3.0, y=3.0, source=f"forged by {user}"))
             forged.append(("pose", data))
             for _ in range(5):
                 put(user, "pose", data)
         for user in ("vision", "dashboard", "cli", "recorder", "motor_bridge"):
-            data = encode(WheelCommand(stamp=time.time(), right=9.0, left=-9.0, reason=f"forged by {user}"))
+            data = encode(WheelCommandMsg(stamp=time.time(), right=9.0, left=-9.0, reason=f"forged by {user}"))
             forged.append(("wheels/cmd", data))
             for _ in range(5):
                 put(user, "wheels/cmd", data)
         # after the forgeries, a rightful one: once it is in, the forged ones had their chance
-        last = encode(Pose(stamp=time.time(), x=1.5, source="vision"))
+        last = encode(PoseMsg(stamp=time.time(), x=1.5, source="vision"))
         wait_until(lambda: put("vision", "pose", last) or poses.has(last), 10, "vision's last pose")
-        last_cmd = encode(WheelCommand(stamp=time.time(), right=0.5, left=0.5))
+        last_cmd = encode(WheelCommandMsg(stamp=time.time(), right=0.5, left=0.5))
         wait_until(lambda: put("controller", "wheels/cmd", last_cmd) or cmds.has(last_cmd), 10, "last command")
         time.sleep(0.3)
         arrived = [
-            (k, decode(Pose if k == "pose" else WheelCommand, d))
+            (k, decode(PoseMsg if k == "pose" else WheelCommandMsg, d))
             for k, d in forged
             if (poses if k == "pose" else cmds).has(d)
         ]
@@ -160,7 +160,7 @@ def test_the_stack_runs_under_the_acl_and_an_operator_drives_it(
     from conftest import stop_process
 
     from services.runtime import query_sync
-    from wmr.messages import ControllerStatus, ResetPose, StartRequest, WheelState
+    from wmr.messages import ControllerStatusMsg, ResetPose, StartRequest, WheelState
 
     endpoint, pw = acl_router
     common = ["--robot", ROBOT, "--connect", endpoint]
@@ -184,11 +184,11 @@ def test_the_stack_runs_under_the_acl_and_an_operator_drives_it(
                                                stderr=out, stdin=subprocess.DEVNULL, env=env)  # fmt: skip
             if name == "simulator":
                 wait_until(pty.exists, 30, "the simulator's MCU pty")
-        status: list[ControllerStatus] = []
+        status: list[ControllerStatusMsg] = []
         wheels: list[WheelState] = []
         subs = [
             cli.declare_subscriber(keys.key(ROBOT, "controller/status"),
-                                   lambda s: status.append(decode(ControllerStatus, s.payload.to_bytes()))),
+                                   lambda s: status.append(decode(ControllerStatusMsg, s.payload.to_bytes()))),
             cli.declare_subscriber(keys.key(ROBOT, "wheels/state"),
                                    lambda s: wheels.append(decode(WheelState, s.payload.to_bytes()))),
         ]  # fmt: skip

@@ -28,17 +28,17 @@ class KeySpec:
 
 
 KEYS: tuple[KeySpec, ...] = (
-    KeySpec("pose", "pub", "vision (or the simulator with --pose-hz > 0)", "camera rate, 30 Hz default", m.Pose,
+    KeySpec("pose", "pub", "vision (or the simulator with --pose-hz > 0)", "camera rate, 30 Hz default", m.PoseMsg,
             "pose of M, stamped at capture; marker_lost when not seen"),
     KeySpec("wheels/cmd", "pub", "controller",
             "once per wheels/state while running (once per pose with --estimator none), 10 Hz zeros otherwise",
-            m.WheelCommand, "wheel-speed set-points"),
+            m.WheelCommandMsg, "wheel-speed set-points"),
     KeySpec("wheels/state", "pub", "motor_bridge (simulator without --serial)", "100 Hz (MCU feedback rate)",
             m.WheelState, "measured wheel speeds, encoder angles, set-points and voltages"),
     KeySpec("bridge/health", "pub", "motor_bridge", "2 Hz and on every link change", m.BridgeHealth,
             "serial link: state, round-trip time, CRC errors, dropped frames, reconnects"),
     KeySpec("controller/status", "pub", "controller", "with each command while running, 10 Hz otherwise",
-            m.ControllerStatus, "e, e1 used, d_hat, state and why; the pose used, camera latency, gate, slip"),
+            m.ControllerStatusMsg, "e, e1 used, d_hat, state and why; the pose used, camera latency, gate, slip"),
     KeySpec("reference", "pub", "controller", "with each command while running", m.Reference,
             "the desired point D at the time the step was for"),
     KeySpec("vision/stats", "pub", "vision", "every 2 s", m.CameraStats,

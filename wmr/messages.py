@@ -16,13 +16,13 @@ field's range and the ranges of the parameter tables.
 quantity                  bound                        where
 ========================  ===========================  ==========================================
 stamp                     0 .. 4102444800 s (2100)     every ``stamp``
-position (published)      abs <= 100 m                 Pose, Reference, SimTruth, status x, y
-tracking error            abs <= 1000 m                ControllerStatus e1, e2, e1_used
+position (published)      abs <= 100 m                 PoseMsg, Reference, SimTruth, status x, y
+tracking error            abs <= 1000 m                ControllerStatusMsg e1, e2, e1_used
 position (commanded)      abs <= ARENA_M = 10 m        ResetPose x, y (the arena, centred on 0)
-heading                   abs <= 1e6 rad               Pose, SimTruth (truth is not wrapped)
+heading                   abs <= 1e6 rad               PoseMsg, SimTruth (truth is not wrapped)
 heading (commanded)       abs <= 1000 rad, wrapped     ResetPose theta (the simulator wraps it)
 wheel angle               abs <= 1e9 rad               WheelState angle_* (accumulated encoder)
-wheel speed               abs <= 100 rad/s             WheelCommand, WheelState, SimTruth
+wheel speed               abs <= 100 rad/s             WheelCommandMsg, WheelState, SimTruth
 linear speed              abs <= 10 m/s                Reference v*, dhat*, slip_*
 acceleration              abs <= 100 m/s^2             Reference a*
 voltage                   abs <= 48 V                  WheelState voltage_*
@@ -97,8 +97,8 @@ class Message(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=T
     unless they have a default."""
 
 
-class Pose(Message, frozen=True):
-    """Pose of the axle midpoint M in the world (floor) frame, as measured."""
+class PoseMsg(Message, frozen=True):
+    """PoseMsg of the axle midpoint M in the world (floor) frame, as measured."""
 
     stamp: Stamp  #: capture time of the frame the pose comes from
     seq: Seq = 0
@@ -110,7 +110,7 @@ class Pose(Message, frozen=True):
     source: Text = ""  #: who measured it: "sim-camera", "vision", ...
 
 
-class WheelCommand(Message, frozen=True):
+class WheelCommandMsg(Message, frozen=True):
     """Wheel-speed set-points for the inner loop."""
 
     stamp: Stamp  #: when it was computed
@@ -151,7 +151,7 @@ class Reference(Message, frozen=True):
     trajectory: Text = ""
 
 
-class ControllerStatus(Message, frozen=True):
+class ControllerStatusMsg(Message, frozen=True):
     """The controller's state after each step (and at 10 Hz while idle)."""
 
     stamp: Stamp
@@ -344,11 +344,11 @@ class CommandEvent(Message, frozen=True):
 
 
 MESSAGES: tuple[type[Message], ...] = (
-    Pose,
-    WheelCommand,
+    PoseMsg,
+    WheelCommandMsg,
     WheelState,
     Reference,
-    ControllerStatus,
+    ControllerStatusMsg,
     CameraStats,
     SimTruth,
     BridgeHealth,

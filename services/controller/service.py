@@ -62,20 +62,20 @@ from wmr.errors import ConfigError, require_non_negative, require_positive
 from wmr.estimator import ESTIMATORS, make_estimator
 from wmr.messages import (
     CommandReply,
-    ControllerStatus,
+    ControllerStatusMsg,
     Empty,
-    Pose,
+    PoseMsg,
     Reference,
     SetGains,
     StartRequest,
     StopRequest,
-    WheelCommand,
+    WheelCommandMsg,
     WheelState,
 )
 from wmr.params import RobotParams
 from wmr.trajectories import TRAJECTORIES, Trajectory, Waypoints, make_trajectory
 from wmr.tune import LIVE_TUNING, Tuning, load_tuning
-from wmr.types import Pose as CorePose
+from wmr.types import Pose
 from wmr.types import WheelCommand as WheelCommandCore
 
 log = logging.getLogger("wmr.controller")
@@ -118,7 +118,7 @@ class ControllerConfig:
     #: the same stack (not after a clean stop, nor across a new ``wmr up``); True: whenever it is
     #: still in time; False: never
     resume: bool | None = None
-    #: the only ``Pose.source`` that may steer the robot ("vision" on a camera, "sim-camera"
+    #: the only ``PoseMsg.source`` that may steer the robot ("vision" on a camera, "sim-camera"
     #: for the simulator's own poses); poses from any other source are refused and counted
     pose_source: str = "vision"
     max_pose_ahead_s: float = MAX_POSE_AHEAD_S  #: clock skew allowed on a pose's stamp, s
@@ -168,7 +168,7 @@ CONFIG_FIELDS: dict[str, tuple[str, str, str]] = {
     "pose_source": (
         "name",
         "--pose-source",
-        "the one Pose.source that may steer the robot: vision, or sim-camera for the simulator's own poses",
+        "the one PoseMsg.source that may steer the robot: vision, or sim-camera for the simulator's own poses",
     ),
     "max_pose_ahead_s": (
         "non-negative",
@@ -395,7 +395,7 @@ class ControllerService:
         self.run: Run | None = None
         self.ramp: Ramp | None = None
         self.running_since = 0.0  #: wall time the current running period began
-        self.newest_pose: Pose | None = None  #: newest pose accepted (marker lost or not)
+        self.newest_pose: PoseMsg | None = None  #: newest pose accepted (marker lost or not)
         self.newest_valid_stamp = -math.inf  #: capture time of the newest usable pose
         self.wheels: WheelState | None = None
         self.started = time.monotonic()  #: when this process's service began
@@ -430,7 +430,7 @@ class ControllerService:
         self._put_status = n.publisher("controller/status")
         self._put_ref = n.publisher("reference")
         n.subscribe("wheels/state", WheelState, self._guard(self.on_wheels))
-        n.subscribe("pose", Pose, self._guard(self.on_pose))
+        n.subscribe("pose", PoseMsg, self._guard(self.on_pose))
         n.queryable("controller/start", StartRequest, self._guard_query(self.on_start))
         n.queryable("controller/stop", StopRequest, self._guard_query(self.on_stop))
         n.queryable("controller/estop", StopRequest, self._guard_query(self.on_estop))
@@ -519,7 +519,7 @@ class ControllerService:
             counts = ", ".join(f"{k} {v}" for k, v in sorted(self.refused.items()))
             log.warning("pose refused: %s (refused so far: %s)", text, counts)
 
-    def provenance_ok(self, p: Pose, t: float) -> bool:
+    def provenance_ok(self, p: PoseMsg, t: float) -> bool:
         """Whether ``p`` may steer the robot: from the configured source, stamped no further
         ahead than the allowed skew, and newer in its source's sequence (a source silent for
         SEQ_RESTART_S may start over). Refusals are counted by cause."""
@@ -539,7 +539,7 @@ class ControllerService:
             return False
         return True
 
-    def plausible(self, p: Pose) -> bool:
+    def plausible(self, p: PoseMsg) -> bool:
         """Without the estimator's gate: refuse a pose the robot cannot have reached from the
         newest accepted one (faster than twice its top speed, plus the camera's noise)."""
         prev = self.newest_pose
@@ -553,7 +553,7 @@ class ControllerService:
             return False
         return True
 
-    def on_pose(self, p: Pose) -> None:
+    def on_pose(self, p: PoseMsg) -> None:
         t = self.clock()
         key = self.node.key("pose")
         if not all(math.isfinite(v) for v in (p.stamp, p.x, p.y, p.theta)):
@@ -575,7 +575,7 @@ class ControllerService:
         age = t - p.stamp
         prev_valid = self.newest_valid_stamp
         if not p.marker_lost:
-            self.est.camera(p.stamp, CorePose(p.x, p.y, p.theta), t)
+            self.est.camera(p.stamp, Pose(p.x, p.y, p.theta), t)
             self.latencies.append(age)
         if not p.marker_lost and age <= self.deadman_s:
             self.newest_valid_stamp = p.stamp
@@ -590,9 +590,9 @@ class ControllerService:
             self.resume(t, p.stamp - max(prev_valid, self.running_since))
         if time.monotonic() - self.last_step_mono < self.min_step_gap:
             return  # a burst of poses: at most one step per control period
-        self.step(p.stamp, CorePose(p.x, p.y, p.theta), p.stamp, t)
+        self.step(p.stamp, Pose(p.x, p.y, p.theta), p.stamp, t)
 
-    def on_pose_estimated(self, p: Pose, t: float) -> None:
+    def on_pose_estimated(self, p: PoseMsg, t: float) -> None:
         """A camera pose for the estimator; the steps come with the wheel states."""
         if self.newest_pose is None or p.stamp > self.newest_pose.stamp:
             self.newest_pose = p
@@ -601,7 +601,7 @@ class ControllerService:
         if p.stamp < self.accept_from:
             return  # captured before the run's start: the robot may have been put elsewhere since
         prev_valid = self.newest_valid_stamp
-        verdict = self.est.camera(p.stamp, CorePose(p.x, p.y, p.theta), t)
+        verdict = self.est.camera(p.stamp, Pose(p.x, p.y, p.theta), t)
         if verdict == "invalid":
             self.node.reject(self.node.key("pose"), "pose the estimator cannot use")
             return
@@ -619,7 +619,7 @@ class ControllerService:
 
     # --- control ----------------------------------------------------------------------------
 
-    def step(self, t_used: float, pose: CorePose, pose_stamp: float, t: float) -> None:
+    def step(self, t_used: float, pose: Pose, pose_stamp: float, t: float) -> None:
         """One law step on ``pose``, the robot's pose at ``t_used`` (wall clock); ``pose_stamp``
         labels the command and status (the camera pose's stamp, or the estimate's time)."""
         run = self.run
@@ -772,7 +772,7 @@ class ControllerService:
                 return
         self.last_cmd = (mono, reason)
         self._put_cmd(
-            WheelCommand(
+            WheelCommandMsg(
                 stamp=t, seq=self.seq["cmd"], right=_f(right), left=_f(left), pose_stamp=pose_stamp, reason=reason
             )
         )
@@ -797,7 +797,7 @@ class ControllerService:
         dhat2: float = 0.0,
         saturated: bool = False,
         mode: str = "",
-        pose: CorePose | None = None,
+        pose: Pose | None = None,
     ) -> None:
         run = self.run
         es = self.est.status
@@ -806,7 +806,7 @@ class ControllerService:
             reason = self.deadman_text(t) if self.state == DEADMAN else self.reason
         newest = self.newest_pose.stamp if self.newest_pose is not None else None
         self._put_status(
-            ControllerStatus(
+            ControllerStatusMsg(
                 stamp=t,
                 seq=self.seq["status"],
                 state=self.state,

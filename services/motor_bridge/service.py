@@ -46,7 +46,7 @@ from services.runtime import Node, add_zenoh_args, load_config_file, run_service
 from wmr import keys
 from wmr import protocol as p
 from wmr.errors import ConfigError
-from wmr.messages import BridgeHealth, WheelCommand, WheelState
+from wmr.messages import BridgeHealth, WheelCommandMsg, WheelState
 from wmr.params import MotorParams, RobotParams
 from wmr.sensing import ClockMap
 
@@ -160,10 +160,10 @@ class Bridge:
     # --- zenoh side ---
 
     def declare(self) -> None:
-        self.node.subscribe("wheels/cmd", WheelCommand, self.on_command)
+        self.node.subscribe("wheels/cmd", WheelCommandMsg, self.on_command)
         self.node.watch_liveliness(keys.alive_key(self.node.robot, self.cfg.controller_service), self.on_liveliness)
 
-    def on_command(self, cmd: WheelCommand) -> None:
+    def on_command(self, cmd: WheelCommandMsg) -> None:
         if not (math.isfinite(cmd.right) and math.isfinite(cmd.left)):
             self.node.reject(self.key_cmd, f"non-finite set-point ({cmd.right}, {cmd.left})")
             return

@@ -68,18 +68,18 @@ from wmr.messages import (
     ARENA_M,
     PAYLOAD_MAX_KG,
     CommandReply,
-    Pose,
+    PoseMsg,
     ResetPose,
     SetDisturbance,
     SetPayload,
     SimTruth,
     UnplugSerial,
-    WheelCommand,
+    WheelCommandMsg,
     WheelState,
 )
 from wmr.model import PlantConsts, PlantState, advance, initial_state, plant_consts, slip_at
 from wmr.params import InnerLoopParams, MotorParams, Payload, PlantParams, RobotParams, design_inner_loop
-from wmr.types import Pose as PlantPose
+from wmr.types import Pose
 
 log = logging.getLogger("wmr.simulator")
 NEVER = sys.maxsize  #: a physics step that never comes (e.g. no own poses with pose_hz = 0)
@@ -435,7 +435,7 @@ class Simulator:
         # output state
         self.pose_seq = 0
         self.state_seq = 0
-        self.pending: deque[tuple[float, Pose]] = deque()  #: (monotonic due time, pose) for the latency
+        self.pending: deque[tuple[float, PoseMsg]] = deque()  #: (monotonic due time, pose) for the latency
         # counters for the log
         self.diverged = 0
         self._diverged_logged = -math.inf  #: monotonic time of the last "diverged" log line
@@ -453,7 +453,7 @@ class Simulator:
         self.port: PtyPort | TcpPort | None = None
         if cfg.serial:
             self._make_mcu()
-        self.restart(PlantPose(cfg.x0, cfg.y0, cfg.theta0))
+        self.restart(Pose(cfg.x0, cfg.y0, cfg.theta0))
 
     # --- the emulated microcontroller (serial mode) ---
 
@@ -546,7 +546,7 @@ class Simulator:
 
     # --- time and plant ---
 
-    def restart(self, pose: PlantPose) -> None:
+    def restart(self, pose: Pose) -> None:
         """The robot at rest at ``pose``, integrators cleared, simulated time 0 from now."""
         old = getattr(self, "state", None)
         self.state = initial_state(pose)
@@ -673,7 +673,7 @@ class Simulator:
         ny = self.rng.gauss(0.0, cfg.pose_noise_m) if cfg.pose_noise_m else 0.0
         nth = self.rng.gauss(0.0, cfg.pose_noise_rad) if cfg.pose_noise_rad else 0.0
         self.pose_seq += 1
-        pose = Pose(
+        pose = PoseMsg(
             stamp=self._stamp(s.step, now, epoch),
             seq=self.pose_seq,
             x=s.x + nx,
@@ -741,7 +741,7 @@ class Simulator:
             log.warning("no wheel command for %.2f s: set-points to zero", self.cfg.cmd_timeout_s)
             self._zero("timeout")
 
-    def on_command(self, cmd: WheelCommand) -> None:
+    def on_command(self, cmd: WheelCommandMsg) -> None:
         if not _finite(cmd.right, cmd.left):
             self.node.reject(self.key_cmd, f"non-finite set-point ({cmd.right}, {cmd.left})")
             return
@@ -777,7 +777,7 @@ class Simulator:
         theta = math.remainder(req.theta, 2.0 * math.pi)  # wrapped to [-pi, pi]
         self.tick()
         self._zero("none")
-        self.restart(PlantPose(req.x, req.y, theta))
+        self.restart(Pose(req.x, req.y, theta))
         log.info("reset to (%.3f, %.3f, %.3f); simulated time restarts", req.x, req.y, theta)
         self.tick()
         return CommandReply(ok=True, detail={"x": req.x, "y": req.y, "theta": theta, "t_sim": 0.0})
@@ -827,7 +827,7 @@ class Simulator:
         """Take commands, answer queries and watch the controller (outputs exist from __init__)."""
         n = self.node
         if self.mcu is None:
-            n.subscribe("wheels/cmd", WheelCommand, self.on_command)
+            n.subscribe("wheels/cmd", WheelCommandMsg, self.on_command)
         n.queryable("sim/reset", ResetPose, self.on_reset)
         n.queryable("sim/payload", SetPayload, self.on_payload)
         n.queryable("sim/disturbance", SetDisturbance, self.on_disturbance)
@@ -838,7 +838,7 @@ class Simulator:
 
     async def run(self) -> None:
         """Tick every TICK_S until cancelled (simulated time starts at 0 here)."""
-        self.restart(PlantPose(self.cfg.x0, self.cfg.y0, self.cfg.theta0))
+        self.restart(Pose(self.cfg.x0, self.cfg.y0, self.cfg.theta0))
         next_wake = time.monotonic()
         self._watch_serial(True)
         try:

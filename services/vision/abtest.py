@@ -34,7 +34,7 @@ import zenoh
 
 from services.runtime import ZenohSettings, query_sync, zenoh_config
 from wmr import keys
-from wmr.messages import Pose, ResetPose, decode, encode
+from wmr.messages import PoseMsg, ResetPose, decode, encode
 
 PLANT, CTRL = "abplant", "abctrl"
 RELAY_SOURCE = "ab-relay"  #: the pose source the relay gives both streams (the controller's --pose-source)
@@ -77,7 +77,7 @@ class Relay:
                 with self.lock:
                     self.pose_seq += 1
                     seq = self.pose_seq
-                pose = msgspec.structs.replace(decode(Pose, data), source=RELAY_SOURCE, seq=seq)
+                pose = msgspec.structs.replace(decode(PoseMsg, data), source=RELAY_SOURCE, seq=seq)
                 data = encode(pose)
             # One put at a time, and none once closing: a zenoh publisher used from two threads
             # at once (two links share the pose publisher) or while undeclared raises.

@@ -1,4 +1,4 @@
-"""``wmr vision``: the overhead-camera tracker. Frames in, :class:`~wmr.messages.Pose` out.
+"""``wmr vision``: the overhead-camera tracker. Frames in, :class:`~wmr.messages.PoseMsg` out.
 
 Sources: ``zenoh`` (the simulated camera's frames on ``wmr/<robot>/camera/frame``, or
 ``zenoh:KEY`` for another key), a camera device (``0``, ``/dev/video2``), a video file, an
@@ -42,7 +42,7 @@ from services.vision.frames import FrameError, decode_frame, frame_key
 from services.vision.sources import Frame, kind_of, open_source
 from wmr import keys
 from wmr.errors import ConfigError
-from wmr.messages import CameraStats, Pose, decode, encode
+from wmr.messages import CameraStats, PoseMsg, decode, encode
 from wmr.sensing import CameraSpread, PoseSpread
 from wmr.vision.camera import Camera
 from wmr.vision.tracker import REFINEMENTS, MarkerTracker, Measurement, TrackerConfig
@@ -325,7 +325,7 @@ class Service:
     def publish(self, m: Measurement) -> None:
         self.seq += 1
         ok = all(math.isfinite(v) for v in (m.x, m.y, m.theta, m.quality)) and m.stamp >= 0
-        pose = Pose(
+        pose = PoseMsg(
             stamp=m.stamp if math.isfinite(m.stamp) and m.stamp >= 0 else 0.0,
             seq=self.seq,
             x=m.x if ok else 0.0,
@@ -337,7 +337,7 @@ class Service:
         )
         data = encode(pose)
         try:
-            decode(Pose, data)  # the receivers' bounds (a frame stamped in the year 3000, x = 1e9 m)
+            decode(PoseMsg, data)  # the receivers' bounds (a frame stamped in the year 3000, x = 1e9 m)
         except ValueError as exc:
             self.bad += 1
             if self.bad <= 5 or self.bad % 1000 == 0:
