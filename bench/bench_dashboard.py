@@ -37,7 +37,7 @@ import msgspec
 import zenoh
 
 from dashboard.chromium import launch_chromium
-from services.runtime import ZenohSettings, zenoh_config
+from services.common.node import ZenohSettings, zenoh_config
 from wmr import keys
 from wmr.messages import ControllerStatusMsg, decode
 

@@ -26,7 +26,8 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from services.runtime import ZenohSettings, query_sync, zenoh_config
+from services.common.client import query_sync
+from services.common.node import ZenohSettings, zenoh_config
 from wmr import keys
 from wmr.messages import PoseMsg, StartRequest, WheelCommandMsg, decode, encode
 
@@ -36,7 +37,7 @@ ROBOT = "bench"
 
 ECHO = """
 import sys, time, zenoh
-from services.runtime import ZenohSettings, zenoh_config
+from services.common.node import ZenohSettings, zenoh_config
 s = zenoh.open(zenoh_config(ZenohSettings(connect=(sys.argv[1],))))
 pub = s.declare_publisher("bench/pong")
 sub = s.declare_subscriber("bench/ping", lambda smp: pub.put(smp.payload.to_bytes()))

@@ -2,7 +2,7 @@
 
 It is a zenoh service like the others (liveliness ``alive/dashboard``, clean shutdown on
 SIGINT/SIGTERM) that also runs a viser server. Zenoh samples are handed to the asyncio loop
-(:class:`services.runtime.Node`) and fed to a pure :class:`dashboard.state.DashboardState`; a
+(:class:`services.common.node.Node`) and fed to a pure :class:`dashboard.state.DashboardState`; a
 render task draws that state into viser at a fixed rate (``--render-hz``, 15 by default),
 inside ``server.atomic()``, whatever the message rates, and the 3D scene at a lower one
 (``--scene-hz``). Every GUI element and scene node is the server's (not per client), so all
@@ -55,7 +55,8 @@ import numpy as np
 
 from dashboard.config import DashboardConfig, add_config_args, config_from, port_taken
 from dashboard.state import SERVICES, DashboardState, LoadTest, sample_path
-from services.runtime import Node, add_zenoh_args, load_config_file, query, run_service, zenoh_settings_from_args
+from services.common.client import query
+from services.common.node import Node, add_zenoh_args, load_config_file, run_service, zenoh_settings_from_args
 from wmr import keys
 from wmr.controllers import CONTROLLERS
 from wmr.disturbances import BUILTIN_PROFILES
@@ -280,8 +281,8 @@ class Dashboard:
 
     async def load_test(self, req: LoadTestRequest, client: Any = None) -> None:
         """Set up, run ``req.loops`` loops, stop, and write the results (see the module doc)."""
-        from services.live_experiment import Collector
-        from services.recorder import Recorder
+        from services.common.live_run import Collector
+        from services.common.recording import Recorder
 
         cmd = "load test"
         s = self.state
@@ -398,7 +399,7 @@ class Dashboard:
     ) -> dict[str, Any]:
         """In a worker thread: stop recording, build the rows like ``wmr experiment --live``,
         compute the metrics (per loop) and write the files."""
-        from services.live_experiment import rows_from_wire
+        from services.common.live_run import rows_from_wire
         from wmr.experiment import write_run_files
         from wmr.metrics import compute_metrics
         from wmr.sim import COLUMNS, ExperimentConfig, RunResult, resolve

@@ -161,7 +161,7 @@ def load(path: str | os.PathLike[str] | None, env: Mapping[str, str] | None = No
     """The settings the dashboard started with ``--config path`` (None: ``$WMR_DASHBOARD_CONFIG``
     if set) and no other flags will use, in environment ``env`` (default: the process's);
     ConfigError if the file cannot be read or has a bad value."""
-    from services.runtime import load_config_file
+    from services.common.node import load_config_file
 
     env = os.environ if env is None else env
     file = os.fspath(path) if path is not None else (env.get(CONFIG_ENV) or None)

@@ -2,7 +2,7 @@
 checks and scripts.
 
 A service is alive while its liveliness token ``wmr/<robot>/alive/<service>`` is on the zenoh
-network (``services.runtime.serve`` declares it; zenoh drops it within about a second of a
+network (``services.common.node.serve`` declares it; zenoh drops it within about a second of a
 crash). Without service names (or with ``--router``) it checks only that the router at
 ``--connect`` answers. Exit status: 0 healthy; 1 unhealthy (a token missing, no router
 answering, refused credentials), with one line naming what is missing; 2 bad usage or a bad
@@ -21,8 +21,8 @@ import time
 
 import zenoh
 
-from services.router import load_zenoh_file, zenoh_error_text
-from services.runtime import DEFAULT_ROUTER, ZENOH_CONFIG_ENV, ZenohSettings, zenoh_config
+from services.common.client import load_zenoh_file, zenoh_error_text
+from services.common.node import DEFAULT_ROUTER, ZENOH_CONFIG_ENV, ZenohSettings, zenoh_config
 from wmr import keys
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9_.-]+$")

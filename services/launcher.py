@@ -25,7 +25,7 @@ from typing import IO
 
 import zenoh
 
-from services.runtime import DEFAULT_ROUTER, ZenohSettings, zenoh_config
+from services.common.node import DEFAULT_ROUTER, ZenohSettings, zenoh_config
 from wmr import keys
 from wmr.errors import ConfigError
 from wmr.params import InnerLoopParams, MotorParams, RobotParams, design_inner_loop

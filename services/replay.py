@@ -20,8 +20,9 @@ from typing import Any
 
 import zenoh
 
-from services.recorder import McapFile, zenoh_error
-from services.runtime import Node, add_zenoh_args, run_service, zenoh_config, zenoh_settings_from_args
+from services.common.client import zenoh_error
+from services.common.node import Node, add_zenoh_args, run_service, zenoh_config, zenoh_settings_from_args
+from services.common.recording import McapFile
 from wmr import keys
 from wmr.errors import ConfigError, require_positive
 

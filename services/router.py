@@ -17,14 +17,14 @@ import argparse
 import asyncio
 import json
 import os
-import re
 import signal
 import sys
 from typing import Any
 
 import zenoh
 
-from services.runtime import DEFAULT_ROUTER, ZenohSettings, zenoh_config
+from services.common.client import load_zenoh_file, zenoh_error_text
+from services.common.node import DEFAULT_ROUTER, ZenohSettings, zenoh_config
 from wmr.errors import ConfigError
 
 EPILOG = """\
@@ -66,50 +66,6 @@ def build_parser() -> argparse.ArgumentParser:
         "(a value that is not JSON5 is taken as a string)",
     )
     return p
-
-
-def zenoh_error_text(exc: BaseException, where: bool = True) -> str:
-    """A zenoh error as one readable line: no Rust source locations, the parser's message (with
-    its line and column when ``where``)."""
-    text = re.sub(r"\s+at /\S+?\.rs:\d+\.?", "", str(exc)).replace("\\n", "\n")  # Debug-escaped newlines
-    syntax = re.search(r"-->\s*(\d+):(\d+).*?\n\s*=\s*([^\"\n]+)", text, re.S)
-    msg = re.search(r'msg: "((?:[^"\\]|\\.)*)"', text)
-    if syntax:
-        text = syntax[3].strip()
-        if where:
-            text = f"syntax error at line {syntax[1]}, column {syntax[2]}: {text}"
-    elif msg:
-        loc = re.search(r"line: (\d+), column: (\d+)", text)
-        text = msg[1] + (f" (line {loc[1]}, column {loc[2]})" if loc and where else "")
-    elif "unknown key" in text:
-        text = "unknown key"
-    return " ".join(text.split()).rstrip(".")
-
-
-def open_client(connect: str) -> zenoh.Session:
-    """A client session to the router at ``connect``, or ConfigError saying to start the stack."""
-    try:
-        return zenoh.open(zenoh_config(ZenohSettings(connect=(connect,))))
-    except Exception as exc:  # zenoh.ZError: nothing listens there
-        raise ConfigError(
-            f"cannot reach a zenoh router at {connect}: is the stack running (`make run` or `wmr up`)? "
-            f"({zenoh_error_text(exc)})"
-        ) from None
-
-
-def load_zenoh_file(path: str) -> zenoh.Config:
-    """``zenoh.Config.from_file(path)``, or ConfigError "zenoh config PATH: the problem"."""
-    try:
-        with open(path, "rb"):  # the reasons zenoh's parser would not name clearly
-            pass
-    except FileNotFoundError:
-        raise ConfigError(f"zenoh config {path}: no such file") from None
-    except OSError as exc:  # permission denied (also on a folder on the way), a folder, ...
-        raise ConfigError(f"zenoh config {path}: cannot read it: {exc.strerror}") from None
-    try:
-        return zenoh.Config.from_file(path)
-    except Exception as exc:  # zenoh.ZError with the parser's message
-        raise ConfigError(f"zenoh config {path}: {zenoh_error_text(exc)}") from None
 
 
 def _check_endpoints(flag: str, endpoints: list[str] | None) -> None:

@@ -18,9 +18,9 @@ from typing import Any
 import msgspec
 import zenoh
 
+from services.common.client import open_client
+from services.common.node import DEFAULT_ROUTER
 from services.launcher import DEFAULT_SERVICES
-from services.router import open_client
-from services.runtime import DEFAULT_ROUTER
 from wmr import keys
 from wmr.errors import ConfigError
 from wmr.messages import BridgeHealth, ControllerStatusMsg, Message, WheelCommandMsg, WheelState, decode

@@ -101,7 +101,7 @@ def zenoh_router() -> Any:
     """
     import zenoh
 
-    from services.runtime import ZenohSettings, zenoh_config
+    from services.common.node import ZenohSettings, zenoh_config
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = zenoh.open(zenoh_config(ZenohSettings(mode="router", connect=(), listen=(endpoint,))))
@@ -116,7 +116,7 @@ def zenoh_client(zenoh_router: str) -> Any:
     """A plain zenoh client session connected to :func:`zenoh_router`."""
     import zenoh
 
-    from services.runtime import ZenohSettings, zenoh_config
+    from services.common.node import ZenohSettings, zenoh_config
 
     session = zenoh.open(zenoh_config(ZenohSettings(connect=(zenoh_router,))))
     try:

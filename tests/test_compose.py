@@ -160,7 +160,7 @@ def latencies(mcap: Path) -> dict[str, float]:
     share the kernel's. The camera's capture → arrival median is the run's `pose_latency_s`."""
     import bisect
 
-    from services.recorder import read_mcap
+    from services.common.recording import read_mcap
     from wmr import keys
     from wmr.messages import WheelCommandMsg, WheelState, decode
 
@@ -309,7 +309,7 @@ def session(stack: Stack) -> Iterator[Any]:
     """A zenoh client on the host, through the router's published port."""
     import zenoh
 
-    from services.runtime import ZenohSettings, zenoh_config
+    from services.common.node import ZenohSettings, zenoh_config
 
     s = zenoh.open(zenoh_config(ZenohSettings(mode="client", connect=(stack.connect,), listen=())))
     try:
@@ -352,7 +352,7 @@ def test_a_live_run_from_the_host_tracks_as_well_as_outside_containers(
 
 
 def start_run(session: Any) -> float:
-    from services.runtime import query_sync
+    from services.common.client import query_sync
     from wmr import keys
     from wmr.messages import StartRequest
 
@@ -362,7 +362,7 @@ def start_run(session: Any) -> float:
 
 
 def stop_run(session: Any) -> None:
-    from services.runtime import query_sync
+    from services.common.client import query_sync
     from wmr import keys
     from wmr.messages import Empty
 
@@ -464,7 +464,7 @@ def read_volume_file(stack: Stack, path: str) -> bytes:
 
 
 def test_a_recording_in_the_named_volume_survives_down_and_up(stack: Stack, tmp_path: Path) -> None:
-    from services.recorder import read_mcap
+    from services.common.recording import read_mcap
     from wmr import keys
 
     stack.up("recorder")

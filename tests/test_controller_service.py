@@ -1,7 +1,7 @@
 """The controller service over real zenoh on loopback, with the loop closed through the wire.
 
 Each test runs a zenoh router (``zenoh_router``), the service in-process with
-``services.runtime.serve`` as an asyncio task, and a kinematic robot in the test: a unicycle
+``services.common.node.serve`` as an asyncio task, and a kinematic robot in the test: a unicycle
 (r = 0.06 m, b = 0.155 m) whose wheels follow the newest ``wheels/cmd`` with a 20 ms lag (the
 inner loop's 50 rad/s crossover), integrated and published as ``pose`` (stamped at "capture")
 and ``wheels/state`` at 30 Hz.
@@ -29,6 +29,8 @@ from typing import Any
 import pytest
 import zenoh
 
+from services.common.client import query
+from services.common.node import Node, ZenohSettings, serve
 from services.controller.service import (
     CONFIG_FIELDS,
     ControllerConfig,
@@ -39,7 +41,6 @@ from services.controller.service import (
     main,
     write_state,
 )
-from services.runtime import Node, ZenohSettings, query, serve
 from wmr import keys
 from wmr.errors import ConfigError
 from wmr.messages import (

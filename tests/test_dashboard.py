@@ -22,7 +22,7 @@ from conftest import free_port
 
 from dashboard.app import Dashboard, DashboardConfig, Ui, dashboard, gain_fields
 from dashboard.state import DashboardState, LoopStats, Ring, rate_hz, resample, sample_path, tidy, time_grid
-from services.runtime import ZenohSettings, serve
+from services.common.node import ZenohSettings, serve
 from wmr import keys
 from wmr.errors import ConfigError
 from wmr.messages import (

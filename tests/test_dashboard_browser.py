@@ -30,7 +30,7 @@ import zenoh
 from conftest import Tap, free_port, service_alive, stop_process, wait_until
 
 from dashboard.chromium import CHROMIUM, have_chromium, launch_chromium
-from services.runtime import query_sync
+from services.common.client import query_sync
 from wmr import keys
 from wmr.messages import StartRequest, WheelCommandMsg
 

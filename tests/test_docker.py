@@ -244,9 +244,9 @@ def test_the_simulated_stack_is_what_wmr_up_runs(tmp_path: Path) -> None:
 
 
 def test_the_services_accept_the_mounted_config_files() -> None:
+    from services.common.node import load_config_file
     from services.controller import service as controller
     from services.motor_bridge import service as bridge
-    from services.runtime import load_config_file
     from services.simulator import service as simulator
     from wmr.disturbances import load_profile
 

@@ -287,7 +287,7 @@ def test_fuzzed_payloads_on_every_key_and_query(
 ) -> None:
     rng = random.Random(SEED)
     monitor = Monitor(zenoh_client)
-    from services.runtime import ZenohSettings, zenoh_config
+    from services.common.node import ZenohSettings, zenoh_config
 
     fuzzer = zenoh.open(zenoh_config(ZenohSettings(connect=(zenoh_router,))))
     pubs = {
@@ -381,7 +381,8 @@ def test_fuzzed_payloads_on_every_key_and_query(
 def test_every_query_is_answered_even_when_its_handler_fails(zenoh_router: str, zenoh_client: zenoh.Session) -> None:
     import asyncio
 
-    from services.runtime import Node, ZenohSettings, query_sync, serve
+    from services.common.client import query_sync
+    from services.common.node import Node, ZenohSettings, serve
 
     nodes: list[Node] = []
     ready = threading.Event()

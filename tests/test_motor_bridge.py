@@ -16,9 +16,9 @@ import pytest
 import zenoh
 from conftest import Tap
 
+from services.common.client import query_sync
 from services.motor_bridge.emulator import McuConfig, McuEmulator, PtyPort
 from services.motor_bridge.link import SerialLink
-from services.runtime import query_sync
 from wmr import keys
 from wmr import protocol as p
 from wmr.messages import (

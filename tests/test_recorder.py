@@ -1,4 +1,4 @@
-"""``wmr record`` / ``wmr replay`` and :class:`services.recorder.Recorder` on real zenoh (loopback)."""
+"""``wmr record`` / ``wmr replay`` and :class:`services.common.recording.Recorder` on real zenoh (loopback)."""
 
 from __future__ import annotations
 
@@ -17,9 +17,9 @@ from conftest import WmrRunner, popen_wmr, wmr_command
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from services import recorder
-from services.recorder import MCAP_MAGIC, Recorder, read_mcap, recover
-from services.runtime import Node, ZenohSettings, zenoh_config
+from services.common import recording
+from services.common.node import Node, ZenohSettings, zenoh_config
+from services.common.recording import MCAP_MAGIC, Recorder, read_mcap, recover
 from wmr.errors import ConfigError
 from wmr.messages import ControllerStatusMsg, Message, PoseMsg, WheelState, decode, encode
 
@@ -244,7 +244,7 @@ def test_the_file_is_a_complete_mcap_after_every_sync(
     timed sync during the test, closed chunks written because too many bytes waited."""
     path = tmp_path / "live.mcap"
     if by_size:
-        monkeypatch.setattr(recorder, "COMMIT_BYTES", 300)
+        monkeypatch.setattr(recording, "COMMIT_BYTES", 300)
         rec = Recorder(path, "sy", flush_interval=60.0, chunk_size=500)
     else:
         rec = Recorder(path, "sy", flush_interval=0.05)

@@ -26,8 +26,9 @@ import pytest
 import zenoh
 from conftest import free_port, service_alive, stop_process, wait_until, wmr_command
 
+from services.common.client import query_sync
+from services.common.node import ZenohSettings, zenoh_config
 from services.motor_bridge.emulator import TcpPort, parse_address
-from services.runtime import ZenohSettings, query_sync, zenoh_config
 from services.simulator.service import SimulatorConfig
 from wmr import keys
 from wmr.errors import ConfigError

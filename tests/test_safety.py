@@ -24,7 +24,8 @@ import pytest
 import zenoh
 from conftest import Tap, free_port, service_alive, spawn_wmr, stop_process, wait_until
 
-from services.runtime import ZenohSettings, query_sync, zenoh_config
+from services.common.client import query_sync
+from services.common.node import ZenohSettings, zenoh_config
 from wmr import keys
 from wmr.messages import (
     BridgeHealth,
@@ -248,7 +249,7 @@ def test_a_service_killed_during_a_live_run_is_an_outage_in_its_results(stack: d
     """kill -9 of the controller or the bridge mid-run, restarted 1 s later as `wmr up` would:
     the run resumes (a crash, not a clean stop), and metrics.json has the outage; --strict
     makes it an error."""
-    from services.recorder import read_mcap
+    from services.common.recording import read_mcap
 
     out = stack["dir"] / f"live-{victim}"
     run = live(stack, out, "--strict")
@@ -279,7 +280,7 @@ def test_a_service_killed_during_a_live_run_is_an_outage_in_its_results(stack: d
 def test_the_stack_killed_during_a_live_run_ends_it_and_keeps_the_recording(stack: dict[str, Any]) -> None:
     """kill -9 of the router (with it the whole stack is unreachable): the live run says so
     within a second or two, writes its files with ``interrupted`` and the cause, and exits 3."""
-    from services.recorder import read_mcap
+    from services.common.recording import read_mcap
 
     out = stack["dir"] / "live-router"
     run = live(stack, out, duration=60.0)

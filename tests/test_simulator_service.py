@@ -1,6 +1,6 @@
 """The real-time simulator service over real zenoh sessions on loopback.
 
-Most tests run the service in this process (``services.runtime.serve`` as an asyncio task next
+Most tests run the service in this process (``services.common.node.serve`` as an asyncio task next
 to the test, so ``node.rejected`` can be read); the real-time/CPU test runs it as a child
 process, as ``wmr up`` does. Every test stops the service before it ends.
 """
@@ -25,7 +25,8 @@ from typing import Any
 import pytest
 import zenoh
 
-from services.runtime import Node, ZenohSettings, query, serve
+from services.common.client import query
+from services.common.node import Node, ZenohSettings, serve
 from services.simulator.service import SimulatorConfig, config_from, main, simulator
 from wmr import keys
 from wmr.disturbances import REALISTIC

@@ -18,7 +18,8 @@ import pytest
 import zenoh
 from conftest import Tap, free_port, service_alive, spawn_wmr, stop_process, wait_until
 
-from services.runtime import ZenohSettings, query_sync, zenoh_config
+from services.common.client import query_sync
+from services.common.node import ZenohSettings, zenoh_config
 from wmr import keys
 from wmr.messages import ControllerStatusMsg, Empty, StartRequest, WheelCommandMsg, WheelState
 
@@ -228,7 +229,7 @@ def test_wmr_up_killed_or_hung_up_leaves_no_service_behind(tmp_path: Path, sig: 
 
 
 def test_live_experiment_writes_the_offline_files_plus_the_recording(stack: dict[str, Any]) -> None:
-    from services.recorder import read_mcap
+    from services.common.recording import read_mcap
 
     out = stack["dir"] / "live"
     done = subprocess.run(
@@ -352,7 +353,7 @@ def test_unknown_commands_are_refused_by_name(stack: dict[str, Any]) -> None:
 
 
 def test_run_events_count_deadman_trips_and_see_a_replaced_run() -> None:
-    from services.live_experiment import run_events
+    from services.common.live_run import run_events
 
     def st(stamp: float, state: str, t_run: float) -> ControllerStatusMsg:
         return ControllerStatusMsg(stamp=stamp, state=state, t_run=t_run)

@@ -68,7 +68,7 @@ def test_a_busy_core_slows_the_camera_but_the_wheels_do_not_swing(tmp_path: Path
     import zenoh
     from conftest import free_port, service_alive, wait_until
 
-    from services.runtime import ZenohSettings, zenoh_config
+    from services.common.node import ZenohSettings, zenoh_config
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "XDG_STATE_HOME": str(tmp_path / "state")}

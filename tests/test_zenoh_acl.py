@@ -16,7 +16,7 @@ import pytest
 import zenoh
 from conftest import free_port, wait_until
 
-from services.runtime import ZenohSettings, zenoh_config
+from services.common.node import ZenohSettings, zenoh_config
 from wmr import keys
 from wmr.messages import CommandReply, Empty, PoseMsg, WheelCommandMsg, decode, encode
 
@@ -159,7 +159,7 @@ def test_the_stack_runs_under_the_acl_and_an_operator_drives_it(
 
     from conftest import stop_process
 
-    from services.runtime import query_sync
+    from services.common.client import query_sync
     from wmr.messages import ControllerStatusMsg, ResetPose, StartRequest, WheelState
 
     endpoint, pw = acl_router

@@ -158,7 +158,7 @@ def cmd_experiment(a: argparse.Namespace) -> int:
 
     _sigterm_as_interrupt()  # `kill`, `timeout` and `docker stop` end a run the way Ctrl-C does
     if a.live:
-        from services.live_experiment import run_live
+        from services.common.live_run import run_live
 
         return run_live(a, config_from_args(a, a.flag_defaults))
     rs = resolve(config_from_args(a, a.flag_defaults))
@@ -232,7 +232,7 @@ def cmd_campaign_run(a: argparse.Namespace) -> int:
     kw: dict[str, Any] = {"force": a.force, "progress": not a.quiet, "report": not a.no_report, "mode": mode}
     try:
         if a.live:
-            from services.live_experiment import LiveRunner
+            from services.common.live_run import LiveRunner
 
             with LiveRunner(a.connect, a.robot, quiet=a.quiet) as runner:
                 rows = run_campaign(campaign, out, runner=runner, **kw)

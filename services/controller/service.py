@@ -49,14 +49,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from services.runtime import (
-    Node,
-    add_zenoh_args,
-    load_config_file,
-    now,
-    run_service,
-    zenoh_settings_from_args,
-)
+from services.common.node import Node, add_zenoh_args, load_config_file, now, run_service, zenoh_settings_from_args
 from wmr.controllers import CONTROLLERS, Controller, clamp_wheels, make_controller
 from wmr.errors import ConfigError, require_non_negative, require_positive
 from wmr.estimator import ESTIMATORS, make_estimator

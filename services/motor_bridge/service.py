@@ -42,7 +42,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, fields
 from typing import Any
 
-from services.runtime import Node, add_zenoh_args, load_config_file, run_service, zenoh_settings_from_args
+from services.common.node import Node, add_zenoh_args, load_config_file, run_service, zenoh_settings_from_args
 from wmr import keys
 from wmr import protocol as p
 from wmr.errors import ConfigError

@@ -46,14 +46,8 @@ from typing import Any
 
 import numpy as np
 
+from services.common.node import Node, add_zenoh_args, load_config_file, run_service, zenoh_settings_from_args
 from services.motor_bridge.emulator import Encoders, McuConfig, McuEmulator, PtyPort, TcpPort, parse_address
-from services.runtime import (
-    Node,
-    add_zenoh_args,
-    load_config_file,
-    run_service,
-    zenoh_settings_from_args,
-)
 from services.simulator.simavr import SimavrLink
 from wmr import keys
 from wmr.disturbances import (

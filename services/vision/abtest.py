@@ -32,7 +32,8 @@ from typing import Any
 import msgspec
 import zenoh
 
-from services.runtime import ZenohSettings, query_sync, zenoh_config
+from services.common.client import query_sync
+from services.common.node import ZenohSettings, zenoh_config
 from wmr import keys
 from wmr.messages import PoseMsg, ResetPose, decode, encode
 
@@ -136,7 +137,7 @@ def run_ab(
     order: tuple[str, ...] = ("perfect", "vision"),
 ) -> dict[str, Any]:
     """Both runs; returns their metrics and the ratio vision / perfect of the steady RMS error."""
-    from services.live_experiment import run_live
+    from services.common.live_run import run_live
     from wmr.sim import ExperimentConfig, initial_pose, resolve
 
     work = Path(workdir or tempfile.mkdtemp(prefix="wmr-ab-"))

@@ -26,7 +26,7 @@ from collections import deque
 import cv2
 import zenoh
 
-from services.runtime import Node, add_zenoh_args, run_service, zenoh_settings_from_args
+from services.common.node import Node, add_zenoh_args, run_service, zenoh_settings_from_args
 from services.vision.calibio import SIM_CALIBRATION, load_camera
 from services.vision.frames import ENCODINGS, encode_frame, frame_key
 from wmr.errors import ConfigError, require_non_negative, require_positive

@@ -36,7 +36,7 @@ import numpy as np
 import zenoh
 from numpy.typing import NDArray
 
-from services.runtime import Node, add_zenoh_args, run_service, zenoh_settings_from_args
+from services.common.node import Node, add_zenoh_args, run_service, zenoh_settings_from_args
 from services.vision.calibio import SIM_CALIBRATION, load_camera
 from services.vision.frames import FrameError, decode_frame, frame_key
 from services.vision.sources import Frame, kind_of, open_source

@@ -300,35 +300,6 @@ class Node:
         self._keep.append(self.session.liveliness().declare_subscriber(pattern, on_sample, history=True))
 
 
-async def query(session: zenoh.Session, key: str, request: Message, timeout: float = 2.0) -> CommandReply:
-    """Send a command and wait for its CommandReply (in a thread: zenoh's get blocks)."""
-
-    def ask() -> CommandReply:
-        replies = session.get(key, payload=encode(request), timeout=timeout)
-        for r in replies:
-            if r.ok is not None:
-                return decode(CommandReply, r.ok.payload.to_bytes())
-            return _error_reply(r)
-        return CommandReply(ok=False, error=f"no answer on {key} within {timeout} s (is the service running?)")
-
-    return await asyncio.to_thread(ask)
-
-
-def _error_reply(r: zenoh.Reply) -> CommandReply:
-    err = r.err
-    text = err.payload.to_bytes().decode(errors="replace") if err is not None else "empty reply"
-    return CommandReply(ok=False, error=f"error reply: {text}")
-
-
-def query_sync(session: zenoh.Session, key: str, request: Message, timeout: float = 2.0) -> CommandReply:
-    """:func:`query` for plain (non-async) callers."""
-    for r in session.get(key, payload=encode(request), timeout=timeout):
-        if r.ok is not None:
-            return decode(CommandReply, r.ok.payload.to_bytes())
-        return _error_reply(r)
-    return CommandReply(ok=False, error=f"no answer on {key} within {timeout} s (is the service running?)")
-
-
 async def serve(
     name: str,
     robot: str,

@@ -28,8 +28,7 @@ import msgspec
 import numpy as np
 import zenoh
 
-from services.router import open_client
-from services.runtime import query_sync
+from services.common.client import open_client, query_sync
 from wmr import keys
 from wmr.errors import ConfigError
 from wmr.experiment import default_title, json_ready, staged_dir, write_run_files
@@ -403,7 +402,7 @@ def live_run(
     """
     from tqdm import tqdm
 
-    from services.recorder import Recorder
+    from services.common.recording import Recorder
 
     cfg = rs.cfg
     pose0 = initial_pose(rs.trajectory, cfg.initial_offset)

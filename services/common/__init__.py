@@ -1,0 +1,1 @@
+"""The library under every service process: zenoh node and client, settings, liveliness, live runs, recording."""
