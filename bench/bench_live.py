@@ -140,7 +140,7 @@ def main() -> int:
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     echo = subprocess.Popen([sys.executable, "-c", ECHO, endpoint], env=env)
     ctrl = subprocess.Popen(
-        [sys.executable, "-m", "wmr", "controller", "--robot", ROBOT, "--connect", endpoint,
+        [sys.executable, "-m", "cli", "controller", "--robot", ROBOT, "--connect", endpoint,
          "--state-file", str(Path(state) / "c.json"), "--deadman-s", "5", "--pose-source", "bench"],
         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip

@@ -37,14 +37,14 @@ def free_port() -> int:
 
 def wmr(*args: str, **kw: object) -> subprocess.Popen[str]:
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    return subprocess.Popen([PY, "-m", "wmr", *args], text=True, env=env, **kw)  # type: ignore[call-overload, no-any-return]
+    return subprocess.Popen([PY, "-m", "cli", *args], text=True, env=env, **kw)  # type: ignore[call-overload, no-any-return]
 
 
 def wait_healthy(robot: str, endpoint: str, services: str, timeout: float = 60.0) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         ok = subprocess.run(
-            [PY, "-m", "wmr", "health", "--robot", robot, "--connect", endpoint, *services.split(",")],
+            [PY, "-m", "cli", "health", "--robot", robot, "--connect", endpoint, *services.split(",")],
             capture_output=True,
             text=True,
         )

@@ -98,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     where = ", ".join(a.endpoints)
     path = a.zenoh_config or os.environ.get(ZENOH_CONFIG_ENV)
     if path:
-        load_zenoh_file(path)  # a bad file: ConfigError, one line naming it, exit 2 (wmr.cli)
+        load_zenoh_file(path)  # a bad file: ConfigError, one line naming it, exit 2 (cli.main)
     cfg = zenoh_config(ZenohSettings(connect=a.endpoints, config_file=a.zenoh_config))
     cfg.insert_json5("connect/timeout_ms", json.dumps(max(1, round(a.timeout * 1000))))
     cfg.insert_json5("connect/exit_on_failure", json.dumps(True))
@@ -135,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":  # python -m services.health: as `wmr health`
-    from wmr.cli import main as wmr_main
+if __name__ == "__main__":  # python -m services.health, as `wmr health`
+    from services.common.entry import run_main
 
-    raise SystemExit(wmr_main(["health", *sys.argv[1:]]))
+    raise SystemExit(run_main("health", main))

@@ -161,7 +161,7 @@ class Supervisor:
         #: where the simulator's emulated MCU puts a symlink to its pty, for the bridge
         self.pty_link = (log_dir / f"{self.robot}.mcu-pty").resolve()
         for name in names:
-            argv = [sys.executable, "-m", "wmr", name, "--robot", self.robot, "--connect", self.endpoint]
+            argv = [sys.executable, "-m", "cli", name, "--robot", self.robot, "--connect", self.endpoint]
             if name == "simulator" and serial:
                 argv += ["--serial", "--pty-link", str(self.pty_link)]
                 if mcu == "simavr":

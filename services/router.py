@@ -212,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
     return asyncio.run(run(cfg, f"config {a.config}" if a.config else "no config file"))
 
 
-if __name__ == "__main__":  # python -m services.router: as `wmr router` (errors -> one line, exit 2)
-    from wmr.cli import main as wmr_main
+if __name__ == "__main__":  # python -m services.router, as `wmr router`
+    from services.common.entry import run_main
 
-    raise SystemExit(wmr_main(["router", *sys.argv[1:]]))
+    raise SystemExit(run_main("router", main))

@@ -37,7 +37,7 @@ def _default_sigint() -> None:
 
 def wmr_command(*args: str) -> list[str]:
     """The console script, run with this interpreter (equivalent to ``.venv/bin/wmr``)."""
-    return [sys.executable, "-m", "wmr", *args]
+    return [sys.executable, "-m", "cli", *args]
 
 
 def popen_wmr(*args: str, cwd: Path) -> subprocess.Popen[str]:
@@ -134,7 +134,7 @@ def spawn_wmr(args: list[str], log: Path) -> subprocess.Popen[bytes]:
 
     with open(log, "ab") as out:  # the child keeps its own copy of the descriptor
         return subprocess.Popen(
-            [sys.executable, "-m", "wmr", *args],
+            [sys.executable, "-m", "cli", *args],
             stdout=out,
             stderr=out,
             stdin=subprocess.DEVNULL,

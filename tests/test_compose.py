@@ -134,13 +134,13 @@ def host(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
 
 
 def health(connect: str, *services: str) -> bool:
-    done = run([sys.executable, "-m", "wmr", "health", "--connect", connect, "--robot", ROBOT, *services], 30)
+    done = run([sys.executable, "-m", "cli", "health", "--connect", connect, "--robot", ROBOT, *services], 30)
     return done.returncode == 0
 
 
 def live_run(connect: str, out: Path) -> dict[str, Any]:
     done = run(
-        [sys.executable, "-m", "wmr", "experiment", "--live", "--robot", ROBOT, "--connect", connect, *LIVE,
+        [sys.executable, "-m", "cli", "experiment", "--live", "--robot", ROBOT, "--connect", connect, *LIVE,
          "--out", str(out), "-q", "--json"],
         180,
     )  # fmt: skip
@@ -196,7 +196,7 @@ def outside(host: dict[str, Any], tmp_path_factory: pytest.TempPathFactory) -> d
     env = {**os.environ, "XDG_STATE_HOME": str(folder / "state")}
     with open(folder / "up.log", "wb") as log:
         up = subprocess.Popen(
-            [sys.executable, "-m", "wmr", "up", "--robot", ROBOT, "--listen", connect, "--services", services,
+            [sys.executable, "-m", "cli", "up", "--robot", ROBOT, "--listen", connect, "--services", services,
              "--config-dir", str(DOCKER / "config"), "--log-dir", str(folder / "logs"), "--no-status",
              "--dashboard-port", str(free_port())],
             stdout=subprocess.DEVNULL, stderr=log, stdin=subprocess.DEVNULL, env=env,
@@ -332,7 +332,7 @@ def test_the_dashboard_and_the_router_answer_on_the_published_ports(stack: Stack
     with urllib.request.urlopen(f"http://127.0.0.1:{stack.dashboard_port}/", timeout=30) as reply:
         assert reply.status == 200
         assert b"<html" in reply.read().lower()
-    status = run([sys.executable, "-m", "wmr", "status", "--robot", ROBOT, "--connect", stack.connect,
+    status = run([sys.executable, "-m", "cli", "status", "--robot", ROBOT, "--connect", stack.connect,
                   "--expect", ",".join(sorted(SIM - {"router"}))], 60)  # fmt: skip
     assert status.returncode == 0, status.stdout + status.stderr
 

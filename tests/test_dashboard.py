@@ -509,7 +509,7 @@ def test_the_dashboard_serves_on_the_port_of_its_config_file(zenoh_router: str, 
     (tmp_path / "dashboard.toml").write_text(f"# wmr dashboard --config dashboard.toml\nport = {port}\nrender_hz = 2\n")
     env = {k: v for k, v in os.environ.items() if not k.startswith("WMR_DASHBOARD_")}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "wmr", "dashboard", "--robot", "dash-cfg", "--connect", zenoh_router,
+        [sys.executable, "-m", "cli", "dashboard", "--robot", "dash-cfg", "--connect", zenoh_router,
          "--config", "dashboard.toml", "--runs-dir", str(tmp_path / "runs")],
         cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip

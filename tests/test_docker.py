@@ -22,7 +22,7 @@ from typing import Any
 
 import pytest
 
-from wmr.cli import DELEGATED
+from cli.main import DELEGATED
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
@@ -226,7 +226,7 @@ def test_the_simulated_stack_is_what_wmr_up_runs(tmp_path: Path) -> None:
     }
     assert set(sup.children) <= set(ours)
     for name, child in sup.children.items():
-        assert child.argv[1:4] == ["-m", "wmr", name]
+        assert child.argv[1:4] == ["-m", "cli", name]
         up = options(child.argv[4:])
         service, mine = ours[name]
         assert service == name
@@ -495,7 +495,7 @@ def inline_wmr_commands() -> list[list[str]]:
 
 def wmr_parser(argv: list[str]) -> tuple[argparse.ArgumentParser, list[str]]:
     """The parser of ``wmr CMD ...`` (the service's own for a delegated command) and its args."""
-    from wmr.cli import build_parser
+    from cli.main import build_parser
 
     if argv[1] in DELEGATED:
         return importlib.import_module(DELEGATED[argv[1]][0]).build_parser(), argv[2:]
@@ -686,8 +686,8 @@ def test_the_readme_live_campaign_runs_from_a_container() -> None:
     """The README's live campaign: the repository's campaign file mounted read-only, the results
     into a mounted host folder written as the user, `wmr campaign run --live` flags that parse,
     and a service whose command it may replace."""
+    from cli.main import build_parser
     from wmr.campaign import load_campaign
-    from wmr.cli import build_parser
 
     opts, service, command = readme_campaign()
     assert service in all_services() and all_services()[service].get("entrypoint") is None

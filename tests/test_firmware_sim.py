@@ -275,7 +275,7 @@ def test_a_host_that_reconnects_is_answered_and_the_bridge_probes_the_real_binar
     finally:
         second.close()
     for _ in range(2):  # the bridge's --probe, twice: each a fresh connection and handshake
-        out = subprocess.run([PY, "-m", "wmr", "motor_bridge", "--probe", "--port", str(fw.link)],
+        out = subprocess.run([PY, "-m", "cli", "motor_bridge", "--probe", "--port", str(fw.link)],
                              capture_output=True, text=True, timeout=60)  # fmt: skip
         assert out.returncode == 0, out.stderr
         assert "wmr-dob" in out.stdout and "protocol v1" in out.stdout and "38300 ticks/rev" in out.stdout
@@ -338,7 +338,7 @@ def test_the_simulator_drives_its_wheels_through_the_real_firmware(tmp_path: Pat
     endpoint = f"tcp/127.0.0.1:{port}"
     log = tmp_path / "sim.log"
     with log.open("w") as out:
-        argv = [PY, "-m", "wmr", "simulator", "--robot", "fwsim", "--mode", "peer", "--listen", endpoint,
+        argv = [PY, "-m", "cli", "simulator", "--robot", "fwsim", "--mode", "peer", "--listen", endpoint,
                 "--connect", endpoint, "--serial", "--mcu", "simavr", "--pty-link", str(link)]  # fmt: skip
         proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT)
     try:

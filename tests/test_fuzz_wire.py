@@ -211,7 +211,7 @@ def payload(rng: random.Random, kind: type[m.Message] | None) -> bytes:
 
 def spawn(name: str, args: list[str], log: Path) -> subprocess.Popen[bytes]:
     with open(log, "ab") as out:
-        return subprocess.Popen([sys.executable, "-m", "wmr", name, *args], stdout=out, stderr=out,
+        return subprocess.Popen([sys.executable, "-m", "cli", name, *args], stdout=out, stderr=out,
                                 stdin=subprocess.DEVNULL, env={**os.environ, "PYTHONUNBUFFERED": "1"})  # fmt: skip
 
 

@@ -117,7 +117,7 @@ def test_docs_keys_md_is_generated_from_the_code() -> None:
 
 def test_wmr_keys_prints_every_key() -> None:
     out = subprocess.run(
-        [sys.executable, "-m", "wmr", "keys", "--robot", "r1"], capture_output=True, text=True, check=True
+        [sys.executable, "-m", "cli", "keys", "--robot", "r1"], capture_output=True, text=True, check=True
     ).stdout
     assert out.splitlines()[0].split()[:3] == ["KEY", "KIND", "MESSAGE"]
     for k in KEYS:

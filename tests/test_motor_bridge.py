@@ -138,7 +138,7 @@ def emulator(tmp_path: Path) -> Iterator[Emulator]:
 
 
 def probe(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([PY, "-m", "wmr", "motor_bridge", "--probe", *args], capture_output=True, text=True,
+    return subprocess.run([PY, "-m", "cli", "motor_bridge", "--probe", *args], capture_output=True, text=True,
                           timeout=30)  # fmt: skip
 
 
@@ -215,7 +215,7 @@ def test_pty_unplug_makes_reads_fail_and_the_link_disappear(tmp_path: Path) -> N
 
 def spawn(args: list[str], log: Path) -> subprocess.Popen[bytes]:
     with open(log, "ab") as out:
-        return subprocess.Popen([PY, "-m", "wmr", *args], stdout=out, stderr=out, stdin=subprocess.DEVNULL,
+        return subprocess.Popen([PY, "-m", "cli", *args], stdout=out, stderr=out, stdin=subprocess.DEVNULL,
                                 env={**os.environ, "PYTHONUNBUFFERED": "1"})  # fmt: skip
 
 

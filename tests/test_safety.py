@@ -224,7 +224,7 @@ def test_a_pose_flood_changes_nothing_on_the_serial_link(stack: dict[str, Any]) 
 
 def live(stack: dict[str, Any], out: Path, *extra: str, duration: float = 12.0) -> subprocess.Popen[str]:
     return subprocess.Popen(
-        [sys.executable, "-m", "wmr", "experiment", "--live", "--robot", ROBOT, "--connect", stack["endpoint"],
+        [sys.executable, "-m", "cli", "experiment", "--live", "--robot", ROBOT, "--connect", stack["endpoint"],
          "--trajectory", "circle", "--disturbance", "realistic", "--duration", str(duration), "--settle", "3",
          "--out", str(out), "-q", *extra],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -331,7 +331,7 @@ def test_a_refused_live_run_moves_nothing(stack: dict[str, Any]) -> None:
     wait_until(lambda: t.messages("sim/truth", 0), 10, "the truth")
     where = t.messages("sim/truth", 0)[-1]
     done = subprocess.run(
-        [sys.executable, "-m", "wmr", "experiment", "--live", "--robot", ROBOT, "--connect", stack["endpoint"],
+        [sys.executable, "-m", "cli", "experiment", "--live", "--robot", ROBOT, "--connect", stack["endpoint"],
          "--duration", "5", "--out", str(stack["dir"] / "refused"), "-q"],
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
@@ -351,7 +351,7 @@ def test_wmr_up_refuses_a_taken_dashboard_port(tmp_path: Path) -> None:
         held.listen()
         port = held.getsockname()[1]
         done = subprocess.run(
-            [sys.executable, "-m", "wmr", "up", "--robot", "porttest", "--listen", f"tcp/127.0.0.1:{free_port()}",
+            [sys.executable, "-m", "cli", "up", "--robot", "porttest", "--listen", f"tcp/127.0.0.1:{free_port()}",
              "--services", "dashboard", "--dashboard-port", str(port), "--no-status", "--log-dir", str(tmp_path)],
             capture_output=True, text=True, timeout=60,
         )  # fmt: skip

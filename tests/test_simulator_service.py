@@ -183,7 +183,7 @@ def test_main_reports_config_errors_in_one_line(tmp_path: Path, capsys: pytest.C
 
 def test_help_lists_every_flag_with_its_default() -> None:
     out = subprocess.run(
-        [sys.executable, "-m", "wmr", "simulator", "--help"], capture_output=True, text=True, timeout=30
+        [sys.executable, "-m", "cli", "simulator", "--help"], capture_output=True, text=True, timeout=30
     ).stdout
     for flag in ("--pose-hz", "--pose-latency", "--cmd-timeout", "--disturbance", "--load-kg", "--x0", "--seed"):
         assert flag in out

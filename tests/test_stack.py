@@ -95,7 +95,7 @@ def test_kill_controller_zeroes_wheels_and_restart_resumes_without_jump(stack: d
     assert first_zero - killed < 0.3, f"wheels zeroed {1000 * (first_zero - killed):.0f} ms after kill -9"
 
     status = subprocess.run(
-        [sys.executable, "-m", "wmr", "status", "--robot", ROBOT, "--connect", stack["endpoint"]],
+        [sys.executable, "-m", "cli", "status", "--robot", ROBOT, "--connect", stack["endpoint"]],
         capture_output=True,
         text=True,
         timeout=30,
@@ -161,7 +161,7 @@ def test_kill_simulator_trips_the_deadman(stack: dict[str, Any]) -> None:
 def test_wmr_up_starts_supervises_and_stops(tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     up = subprocess.Popen(
-        [sys.executable, "-m", "wmr", "up", "--robot", ROBOT, "--listen", endpoint, "--no-status",
+        [sys.executable, "-m", "cli", "up", "--robot", ROBOT, "--listen", endpoint, "--no-status",
          "--services", "simulator,motor_bridge,controller",
          "--log-dir", str(tmp_path / "logs")],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
@@ -176,7 +176,7 @@ def test_wmr_up_starts_supervises_and_stops(tmp_path: Path) -> None:
             "stack alive",
         )
         ok = subprocess.run(
-            [sys.executable, "-m", "wmr", "status", "--robot", ROBOT, "--connect", endpoint,
+            [sys.executable, "-m", "cli", "status", "--robot", ROBOT, "--connect", endpoint,
              "--expect", "simulator,motor_bridge,controller"],
             capture_output=True, text=True, timeout=30,
         )  # fmt: skip
@@ -207,7 +207,7 @@ def test_wmr_up_starts_supervises_and_stops(tmp_path: Path) -> None:
 def test_wmr_up_killed_or_hung_up_leaves_no_service_behind(tmp_path: Path, sig: signal.Signals) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     up = subprocess.Popen(
-        [sys.executable, "-m", "wmr", "up", "--robot", ROBOT, "--listen", endpoint, "--no-status",
+        [sys.executable, "-m", "cli", "up", "--robot", ROBOT, "--listen", endpoint, "--no-status",
          "--services", "simulator,controller", "--log-dir", str(tmp_path / "logs")],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
@@ -233,7 +233,7 @@ def test_live_experiment_writes_the_offline_files_plus_the_recording(stack: dict
 
     out = stack["dir"] / "live"
     done = subprocess.run(
-        [sys.executable, "-m", "wmr", "experiment", "--live", "--robot", ROBOT, "--connect", stack["endpoint"],
+        [sys.executable, "-m", "cli", "experiment", "--live", "--robot", ROBOT, "--connect", stack["endpoint"],
          "--trajectory", "circle", "--disturbance", "realistic", "--duration", "8", "--settle", "5",
          "--control-hz", "30", "--out", str(out), "-q", "--json"],
         capture_output=True, text=True, timeout=60,
@@ -272,7 +272,7 @@ def test_live_campaign_interrupted_keeps_the_recording_and_resumes(stack: dict[s
         '[defaults]\nduration = 4.0\nsettle_s = 2.0\ncontrol_hz = 30.0\ndisturbance = "realistic"\n'
         '[matrix]\ncontroller = ["dob", "nodob"]\n'
     )
-    cmd = [sys.executable, "-m", "wmr", "campaign", "run", "c.toml", "--out", "out", "--live", "--robot", ROBOT,
+    cmd = [sys.executable, "-m", "cli", "campaign", "run", "c.toml", "--out", "out", "--live", "--robot", ROBOT,
            "--connect", stack["endpoint"], "--no-report", "-q"]  # fmt: skip
     out = base / "out"
     proc = subprocess.Popen(cmd, cwd=base, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -308,7 +308,7 @@ def test_live_campaign_interrupted_keeps_the_recording_and_resumes(stack: dict[s
 def test_live_experiment_without_a_stack_fails_cleanly(zenoh_router: str, tmp_path: Path) -> None:
     out = tmp_path / "live"
     done = subprocess.run(
-        [sys.executable, "-m", "wmr", "experiment", "--live", "--robot", "nobody", "--connect", zenoh_router,
+        [sys.executable, "-m", "cli", "experiment", "--live", "--robot", "nobody", "--connect", zenoh_router,
          "--duration", "5", "--out", str(out)],
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
@@ -323,7 +323,7 @@ def test_a_live_experiment_does_not_take_over_a_run_that_is_going(stack: dict[st
     tap = tap_of(session)
     started = time.monotonic()
     done = subprocess.run(
-        [sys.executable, "-m", "wmr", "experiment", "--live", "--robot", ROBOT, "--connect", stack["endpoint"],
+        [sys.executable, "-m", "cli", "experiment", "--live", "--robot", ROBOT, "--connect", stack["endpoint"],
          "--duration", "5", "--out", str(out), "-q"],
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip

@@ -73,7 +73,7 @@ def test_a_busy_core_slows_the_camera_but_the_wheels_do_not_swing(tmp_path: Path
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "XDG_STATE_HOME": str(tmp_path / "state")}
     up = subprocess.Popen(
-        [sys.executable, "-m", "wmr", "up", "--robot", "busy", "--listen", endpoint, "--no-status",
+        [sys.executable, "-m", "cli", "up", "--robot", "busy", "--listen", endpoint, "--no-status",
          "--services", "simulator,camera-sim,vision,motor_bridge,controller", "--log-dir", str(tmp_path / "logs")],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
     )  # fmt: skip
@@ -88,7 +88,7 @@ def test_a_busy_core_slows_the_camera_but_the_wheels_do_not_swing(tmp_path: Path
         finally:
             session.close()
         done = subprocess.run(
-            [sys.executable, "-m", "wmr", "experiment", "--live", "--robot", "busy", "--connect", endpoint,
+            [sys.executable, "-m", "cli", "experiment", "--live", "--robot", "busy", "--connect", endpoint,
              "--trajectory", "circle", "--disturbance", "realistic", "--load-kg", "5", "--duration", "40",
              "--settle", "20", "--out", str(tmp_path / "run"), "-q", "--json", "--no-report"],
             capture_output=True, text=True, timeout=150, env=env,
@@ -125,7 +125,7 @@ def test_vision_measures_its_camera_on_a_static_marker(zenoh_router: str, zenoh_
 
     robot = "static"
     procs = [
-        spawn(["-m", "wmr", name, "--robot", robot, "--connect", zenoh_router, *extra], tmp_path / f"{name}.log")
+        spawn(["-m", "cli", name, "--robot", robot, "--connect", zenoh_router, *extra], tmp_path / f"{name}.log")
         for name, extra in (("camera-sim", ["--rate", "30"]), ("vision", []))
     ]
     tap = Tap(zenoh_client, robot, {"vision/stats": CameraStats}, time.time)

@@ -180,7 +180,7 @@ def test_the_stack_runs_under_the_acl_and_an_operator_drives_it(
             user_cfg.write_text(json.dumps({"transport": {"auth": {"usrpwd": {"user": name, "password": pw[name]}}}}))
             env = {**os.environ, "PYTHONUNBUFFERED": "1", "WMR_ZENOH_CONFIG": str(user_cfg)}
             with open(tmp_path / f"{name}.log", "ab") as out:
-                procs[name] = subprocess.Popen([sys.executable, "-m", "wmr", name, *common, *args], stdout=out,
+                procs[name] = subprocess.Popen([sys.executable, "-m", "cli", name, *common, *args], stdout=out,
                                                stderr=out, stdin=subprocess.DEVNULL, env=env)  # fmt: skip
             if name == "simulator":
                 wait_until(pty.exists, 30, "the simulator's MCU pty")

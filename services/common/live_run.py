@@ -587,7 +587,7 @@ def run_live(a: argparse.Namespace, cfg: ExperimentConfig) -> int:
         )
     finally:
         session.close()
-    from wmr.cli import format_metrics
+    from wmr.metrics import format_metrics
 
     if a.json:
         print(json.dumps(json_ready(metrics), indent=2))

@@ -271,3 +271,18 @@ def non_negative(name: str, value: Any) -> Any:
 
 
 __all__ = ["Setting", "Settings", "load_file", "non_negative", "positive"]
+
+
+def add_flag(parser: Any, flag: str, *old: str, **kw: Any) -> argparse.Action:
+    """``parser.add_argument(flag, **kw)`` plus old spellings of it that still parse and stay out
+    of ``--help`` (the naming rule renames flags with one release of grace, see CONTRIBUTING.md).
+
+    ``parser`` may be an argument group. The old spellings share the new one's dest; only the
+    new one carries the default.
+    """
+    action = parser.add_argument(flag, **kw)
+    hidden = {k: v for k, v in kw.items() if k not in ("help", "default", "required", "metavar")}
+    hidden["dest"] = action.dest
+    for spelling in old:
+        parser.add_argument(spelling, help=argparse.SUPPRESS, default=argparse.SUPPRESS, **hidden)
+    return action

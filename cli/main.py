@@ -1,4 +1,5 @@
-"""The ``wmr`` command line: offline experiments and campaigns (later: the live stack).
+"""The ``wmr`` command line: experiments and campaigns (offline or through the live stack), tuning,
+bounds and figures; the service commands are dispatched to their modules (``DELEGATED``).
 
 Errors in what the user typed or in a file exit with status 2 and one line that names the
 problem; Ctrl-C exits with 130 after keeping whatever had finished.
@@ -7,7 +8,6 @@ problem; Ctrl-C exits with 130 after keeping whatever had finished.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import sys
@@ -15,7 +15,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from services.common.settings import add_flag
 from wmr.errors import ConfigError
+from wmr.metrics import format_metrics
 
 EPILOG_EXPERIMENT = """\
 examples:
@@ -75,7 +77,16 @@ def add_experiment_args(p: argparse.ArgumentParser) -> None:
         help=f"one of {', '.join(BUILTIN_PROFILES)}, or a .toml/.json profile file (default none)",
     )
     p.add_argument("--load-kg", type=float, default=0.0, help="payload on the platform from the start, kg (default 0)")
-    p.add_argument("--duration", type=float, default=120.0, help="simulated time, s (default 120)")
+    add_flag(
+        p,
+        "--duration-s",
+        "--duration",
+        dest="duration",
+        type=float,
+        metavar="S",
+        default=120.0,
+        help="simulated time, s (default 120)",
+    )
     p.add_argument(
         "--control-hz",
         type=float,
@@ -85,13 +96,40 @@ def add_experiment_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--physics-hz", type=float, default=1000.0, help="plant integration rate, Hz (default 1000)")
     p.add_argument("--seed", type=int, default=0, help="seed of the pose noise (default 0)")
-    p.add_argument("--settle", type=float, default=60.0, help="steady-state metrics from this time on, s (default 60)")
+    add_flag(
+        p,
+        "--settle-s",
+        "--settle",
+        dest="settle",
+        type=float,
+        metavar="S",
+        default=60.0,
+        help="steady-state metrics from this time on, s (default 60)",
+    )
     p.add_argument("--pose-noise-m", type=float, default=0.0, help="std of measured position noise, m (default 0)")
     p.add_argument("--pose-noise-rad", type=float, default=0.0, help="std of measured heading noise, rad (default 0)")
-    p.add_argument("--pose-latency", type=float, default=0.0, help="camera capture-to-arrival latency, s (default 0)")
+    add_flag(
+        p,
+        "--pose-latency-s",
+        "--pose-latency",
+        dest="pose_latency",
+        type=float,
+        metavar="S",
+        default=0.0,
+        help="camera capture-to-arrival latency, s (default 0)",
+    )
     cam = p.add_argument_group("camera and estimator")
     cam.add_argument("--camera-hz", type=float, default=None, help="camera frame rate, Hz (default --control-hz)")
-    cam.add_argument("--pose-jitter", type=float, default=0.0, help="std of a random extra camera delay, s (default 0)")
+    add_flag(
+        cam,
+        "--pose-jitter-s",
+        "--pose-jitter",
+        dest="pose_jitter",
+        type=float,
+        metavar="S",
+        default=0.0,
+        help="std of a random extra camera delay, s (default 0)",
+    )
     cam.add_argument("--pose-dropout", type=float, default=0.0, help="fraction of camera frames lost (default 0)")
     cam.add_argument(
         "--estimator",
@@ -184,41 +222,6 @@ def cmd_experiment(a: argparse.Namespace) -> int:
         print(format_metrics(metrics))
         print(f"wrote {a.out}/: config.json metrics.json timeseries.csv" + ("" if a.no_report else " report.png"))
     return 0 if metrics["finite"] else 1
-
-
-def format_metrics(m: dict[str, Any]) -> str:
-    def mm(k: str) -> str:
-        v = m.get(k)
-        return "n/a" if v is None or v != v else f"{v * 1000:.3f} mm"
-
-    def num(k: str, fmt: str, unit: str) -> str:
-        v = m.get(k)
-        return "n/a" if v is None or v != v else f"{format(v, fmt)} {unit}"
-
-    steady = m.get("steady_rms_error_m")
-    empty = steady is None or steady != steady
-    return "\n".join(
-        (["note: the run ends before the settling time (--settle): no steady-state figures"] if empty else [])
-        + [
-            f"steady RMS |e|   {mm('steady_rms_error_m')}   (max {mm('steady_max_error_m')})",
-            f"whole-run RMS    {mm('rms_error_m')}   (max {mm('max_error_m')})",
-            f"max cmd step     {num('max_cmd_step_rad_s', '.3f', 'rad/s')} after settling",
-            f"max wheel speed  {m['max_wheel_speed_rad_s']:.2f} rad/s (limit {m['wheel_speed_limit_rad_s']:g})",
-            f"saturated        {100 * m['saturation_fraction']:.1f} % of steps",
-            f"observer RMS err {num('observer_rms_error', '.3g', 'm/s')}",
-            f"speed            {m['real_time_factor']:.0f}x real time ({m['wall_time_s']:.2f} s wall)",
-            f"finite           {'yes' if m['finite'] else 'NO - the run diverged'}",
-        ]
-        + (
-            [
-                f"camera           {m['pose_rate_hz']:.1f} poses/s, latency {num('pose_latency_s', '.3f', 's')} "
-                f"(median, as the controller measured it); {m.get('poses_rejected', 0)} refused by the "
-                f"estimator's gate, {m.get('estimator_reinits', 0)} re-initialisation(s)"
-            ]
-            if "pose_rate_hz" in m
-            else []
-        )
-    )
 
 
 def cmd_campaign_run(a: argparse.Namespace) -> int:
@@ -341,7 +344,7 @@ def cmd_bound(a: argparse.Namespace) -> int:
     from wmr.sim import ExperimentConfig, resolve
 
     if not (0.0 <= a.start < a.to and a.to < float("inf")):
-        raise ConfigError(f"--from and --to must satisfy 0 <= from < to, got --from {a.start:g} --to {a.to:g}")
+        raise ConfigError(f"--from-s and --to-s must satisfy 0 <= from < to, got --from-s {a.start:g} --to-s {a.to:g}")
     intervals(a.start, a.to, a.dt)
     cfg = ExperimentConfig(
         trajectory=a.trajectory,
@@ -520,13 +523,31 @@ def build_parser() -> argparse.ArgumentParser:
             "the camera you describe (circle, eight and the rounded square), and write the best as a TOML of "
             "experiment settings. Feed it the latency and noise `wmr vision` measured on your camera."
         ),
-        epilog="example:\n  wmr tune --camera-hz 30 --pose-latency 0.066 --pose-noise-m 0.0005 "
+        epilog="example:\n  wmr tune --camera-hz 30 --pose-latency-s 0.066 --pose-noise-m 0.0005 "
         "--pose-noise-rad 0.0035 --out tuned.toml\n  wmr experiment --config tuned.toml --out runs/tuned",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     tu.add_argument("--camera-hz", type=float, default=30.0, help="camera frame rate, Hz (default 30)")
-    tu.add_argument("--pose-latency", type=float, default=0.066, help="capture-to-arrival latency, s (default 0.066)")
-    tu.add_argument("--pose-jitter", type=float, default=0.0, help="std of the extra delay, s (default 0)")
+    add_flag(
+        tu,
+        "--pose-latency-s",
+        "--pose-latency",
+        dest="pose_latency",
+        type=float,
+        metavar="S",
+        default=0.066,
+        help="capture-to-arrival latency, s (default 0.066)",
+    )
+    add_flag(
+        tu,
+        "--pose-jitter-s",
+        "--pose-jitter",
+        dest="pose_jitter",
+        type=float,
+        metavar="S",
+        default=0.0,
+        help="std of the extra delay, s (default 0)",
+    )
     tu.add_argument("--pose-noise-m", type=float, default=0.0005, help="position noise std, m (default 0.0005)")
     tu.add_argument("--pose-noise-rad", type=float, default=0.0035, help="heading noise std, rad (default 0.0035)")
     tu.add_argument("--pose-dropout", type=float, default=0.0, help="fraction of frames lost (default 0)")
@@ -534,8 +555,26 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--controller", default="dob", help="controller to tune (default dob)")
     tu.add_argument("--disturbance", default="realistic", help="disturbance profile (default realistic)")
     tu.add_argument("--load-kg", type=float, default=5.0, help="payload, kg (default 5)")
-    tu.add_argument("--duration", type=float, default=60.0, help="length of each search run, s (default 60)")
-    tu.add_argument("--settle", type=float, default=30.0, help="steady state from, s (default 30)")
+    add_flag(
+        tu,
+        "--duration-s",
+        "--duration",
+        dest="duration",
+        type=float,
+        metavar="S",
+        default=60.0,
+        help="length of each search run, s (default 60)",
+    )
+    add_flag(
+        tu,
+        "--settle-s",
+        "--settle",
+        dest="settle",
+        type=float,
+        metavar="S",
+        default=30.0,
+        help="steady state from, s (default 30)",
+    )
     tu.add_argument("--seeds", type=int, default=1, help="noise seeds per course (default 1)")
     tu.add_argument("--samples", type=int, default=24, help="random settings tried first (default 24)")
     tu.add_argument("--rounds", type=int, default=3, help="rounds of local search around the best (default 3)")
@@ -565,7 +604,7 @@ def build_parser() -> argparse.ArgumentParser:
             "controller on the real robot can do better than the true optimum, which is at or below it. "
             "Compare a run's steady RMS error with it."
         ),
-        epilog="example:\n  wmr bound --trajectory circle --disturbance paper-literal --from 60 --to 120",
+        epilog="example:\n  wmr bound --trajectory circle --disturbance paper-literal --from-s 60 --to-s 120",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     bd.add_argument("--trajectory", default="circle", help="trajectory name (default circle)")
@@ -573,10 +612,38 @@ def build_parser() -> argparse.ArgumentParser:
     bd.add_argument(
         "--disturbance", default="paper-literal", help="profile name or .toml/.json file (default paper-literal)"
     )
-    bd.add_argument("--from", dest="start", type=float, default=60.0, help="window start, s (default 60)")
-    bd.add_argument("--to", type=float, default=120.0, help="window end, s (default 120)")
-    bd.add_argument("--dt", type=float, default=0.05, help="control interval of the optimiser, s (default 0.05)")
-    bd.add_argument("--wheel-limit", type=float, help="wheel-speed limit, rad/s (default the robot's, 10)")
+    add_flag(
+        bd,
+        "--from-s",
+        "--from",
+        dest="start",
+        type=float,
+        metavar="S",
+        default=60.0,
+        help="window start, s (default 60)",
+    )
+    add_flag(
+        bd, "--to-s", "--to", dest="to", type=float, metavar="S", default=120.0, help="window end, s (default 120)"
+    )
+    add_flag(
+        bd,
+        "--dt-s",
+        "--dt",
+        dest="dt",
+        type=float,
+        metavar="S",
+        default=0.05,
+        help="control interval of the optimiser, s (default 0.05)",
+    )
+    add_flag(
+        bd,
+        "--wheel-speed-limit",
+        "--wheel-limit",
+        dest="wheel_limit",
+        type=float,
+        metavar="RAD_S",
+        help="wheel-speed limit, rad/s (default the robot's, 10)",
+    )
     bd.add_argument("--csv", help="also write the optimal trajectory and wheel speeds to this CSV file")
     bd.add_argument("--json", action="store_true", help="print the figures as JSON")
     bd.set_defaults(func=cmd_bound)
@@ -606,18 +673,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if argv and argv[0] in DELEGATED:
         import importlib
 
+        from services.common.entry import run_main
+
         module = importlib.import_module(DELEGATED[argv[0]][0])
-        try:
-            return int(module.main(argv[1:]))
-        except ConfigError as exc:
-            print(f"wmr {argv[0]}: error: {exc}", file=sys.stderr)
-            return 2
-        except KeyboardInterrupt:
-            return 130
-        except BrokenPipeError:  # e.g. `wmr status | head -3`
-            with contextlib.suppress(OSError):
-                sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - nothing more reaches the closed pipe
-            return 0
+        return run_main(argv[0], module.main, argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

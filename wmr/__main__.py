@@ -1,3 +1,0 @@
-from wmr.cli import main
-
-raise SystemExit(main())
