@@ -427,7 +427,7 @@ DELEGATED: dict[str, tuple[str, str]] = {
     "camera-sim": ("services.vision.camera_sim", "render the simulated overhead camera's frames from sim/truth"),
     "calibrate": ("services.vision.calibrate", "calibrate the camera: intrinsics, floor frame"),
     "markers": ("services.vision.markers", "write print-ready marker and checkerboard sheets"),
-    "up": ("services.launcher", "start a zenoh router and the whole simulated stack"),
+    "up": ("cli.up", "start a zenoh router and the whole simulated stack"),
     "status": ("services.status", "show which services are alive and what the robot is doing"),
     "record": ("services.recorder", "record every key of a robot to an MCAP file"),
     "replay": ("services.replay", "republish an MCAP recording"),

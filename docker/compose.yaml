@@ -8,7 +8,7 @@
 # Every service joins the zenoh router by its service name (tcp/router:7447) and declares the
 # liveliness token wmr/<robot>/alive/<service>; its health check is `wmr health` on that token.
 # Published ports bind 127.0.0.1 unless a variable says otherwise (see .env and README.md).
-# The services and their flags mirror `wmr up` (services/launcher.py); tests/test_docker.py
+# The services and their flags mirror `wmr up` (cli/up.py); tests/test_docker.py
 # checks they agree. One difference: the simulator and the motor bridge live in different
 # containers, so the emulated MCU's serial port is served on TCP (simulator --mcu-listen) and
 # the bridge opens it as socket://simulator:5555 instead of a pty.

@@ -22,8 +22,8 @@ import time
 import zenoh
 
 from services.common.client import load_zenoh_file, zenoh_error_text
+from services.common.liveliness import alive_services
 from services.common.node import DEFAULT_ROUTER, ZENOH_CONFIG_ENV, ZenohSettings, zenoh_config
-from wmr import keys
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
 
@@ -82,15 +82,6 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     if not a.endpoints or any("/" not in e for e in a.endpoints):
         p.error(f"--connect {a.connect!r}: an endpoint looks like tcp/127.0.0.1:7447")
     return a
-
-
-def alive_services(session: zenoh.Session, robot: str, timeout: float) -> set[str]:
-    """Names of the services whose ``alive/<service>`` token for ``robot`` is present."""
-    alive = set()
-    for reply in session.liveliness().get(keys.alive_key(robot, "*"), timeout=timeout):
-        if reply.ok is not None:
-            alive.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
-    return alive
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -19,8 +19,9 @@ import msgspec
 import zenoh
 
 from services.common.client import open_client
+from services.common.liveliness import alive_services
 from services.common.node import DEFAULT_ROUTER
-from services.launcher import DEFAULT_SERVICES
+from services.common.stack import DEFAULT_SERVICES
 from wmr import keys
 from wmr.errors import ConfigError
 from wmr.messages import BridgeHealth, ControllerStatusMsg, Message, WheelCommandMsg, WheelState, decode
@@ -42,10 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def snapshot(session: zenoh.Session, robot: str, listen_s: float) -> dict[str, Any]:
     """Alive services and the newest controller status / wheel command / wheel state."""
-    alive = set()
-    for reply in session.liveliness().get(keys.alive_key(robot, "*"), timeout=1.0):
-        if reply.ok is not None:
-            alive.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+    alive = alive_services(session, robot, timeout=1.0)
     latest: dict[str, Any] = {}
     lock = threading.Lock()
 

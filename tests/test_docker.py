@@ -200,9 +200,9 @@ def test_each_profile_runs_every_service_of_its_stack_once() -> None:
 
 
 def test_the_simulated_stack_is_what_wmr_up_runs(tmp_path: Path) -> None:
-    """Same services, same flags as services/launcher.py, except the serial link (a pty there,
+    """Same services, same flags as cli/up.py, except the serial link (a pty there,
     TCP between containers here) and settings files, volumes and the dashboard's bind address."""
-    from services.launcher import DEFAULT_SERVICES, Supervisor
+    from cli.up import DEFAULT_SERVICES, Supervisor
 
     sup = Supervisor(
         Namespace(

@@ -377,7 +377,7 @@ def test_the_simulator_drives_its_wheels_through_the_real_firmware(tmp_path: Pat
 def test_wmr_up_mcu_simavr_runs_the_firmware_behind_the_bridge(tmp_path: Path) -> None:
     from argparse import Namespace
 
-    from services.launcher import SIM_GAINS, Supervisor, build_parser
+    from cli.up import SIM_GAINS, Supervisor, build_parser
     from wmr.errors import ConfigError
 
     assert build_parser().parse_args(["--mcu", "simavr"]).mcu == "simavr"

@@ -633,7 +633,7 @@ def up_args(tmp_path: Path, **kw: Any) -> Any:
 
 
 def test_wmr_status_expects_what_wmr_up_starts() -> None:
-    from services.launcher import DEFAULT_SERVICES
+    from services.common.stack import DEFAULT_SERVICES
     from services.status import build_parser
 
     assert "dashboard" in DEFAULT_SERVICES
@@ -642,7 +642,7 @@ def test_wmr_status_expects_what_wmr_up_starts() -> None:
 
 
 def test_up_takes_the_dashboard_url_from_its_config_and_logs_status_changes_only(tmp_path: Path) -> None:
-    from services.launcher import Supervisor
+    from cli.up import Supervisor
 
     sup = Supervisor(up_args(tmp_path, services="simulator,dashboard"))
     assert sup.dashboard_url == "http://127.0.0.1:8080"

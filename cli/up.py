@@ -25,22 +25,11 @@ from typing import IO
 
 import zenoh
 
+from services.common import liveliness
 from services.common.node import DEFAULT_ROUTER, ZenohSettings, zenoh_config
+from services.common.stack import DEFAULT_SERVICES, SIM_GAINS
 from wmr import keys
 from wmr.errors import ConfigError
-from wmr.params import InnerLoopParams, MotorParams, RobotParams, design_inner_loop
-
-#: The simulated stack, in start order. Poses take the camera path: the simulator publishes no
-#: poses of its own, camera-sim renders frames from sim/truth and vision tracks them. With both the
-#: simulator and motor_bridge in it, wheel commands take the hardware path: controller ->
-#: motor_bridge -> serial (a pty) -> the simulator's emulated microcontroller -> motors. Without
-#: motor_bridge (``--services simulator,controller``) the simulator takes wheels/cmd directly.
-SIM_STACK: tuple[str, ...] = ("simulator", "camera-sim", "vision", "motor_bridge", "controller")
-#: The inner-loop gains of the simulator's emulated MCU (wmr.params' design for the default robot),
-#: which the bridge sends to the real firmware with ``--mcu simavr``.
-SIM_GAINS: tuple[float, float] = design_inner_loop(RobotParams(), MotorParams(), InnerLoopParams())
-#: What `wmr up` starts by default: the stack and the web dashboard.
-DEFAULT_SERVICES: tuple[str, ...] = (*SIM_STACK, "dashboard")
 
 
 def _die_with_parent(parent: int) -> Callable[[], None] | None:
@@ -308,13 +297,11 @@ class Supervisor:
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # SIGHUP: its terminal was closed
             loop.add_signal_handler(sig, stop.set)
 
-        def on_alive(sample: zenoh.Sample) -> None:  # zenoh thread: hand over only
-            name = str(sample.key_expr).rsplit("/", 1)[-1]
-            alive = sample.kind == zenoh.SampleKind.PUT
+        def on_alive(name: str, alive: bool) -> None:  # zenoh thread: hand over only
             with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(self.set_alive, name, alive)
 
-        sub = router.liveliness().declare_subscriber(keys.alive_key(self.robot, "*"), on_alive, history=True)
+        sub = liveliness.watch(router, self.robot, on_alive)
         print(f"zenoh router on {self.endpoint}; robot {self.robot!r}; logs in {self.args.log_dir}/")
         if self.dashboard_url:
             print(f"dashboard: {self.dashboard_url}")
