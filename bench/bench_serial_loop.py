@@ -2,7 +2,7 @@
 
 Two stacks side by side on their own loopback routers, same run, same machine:
 
-- serial: ``wmr up --services simulator,motor_bridge,controller`` — controller -> bridge ->
+- serial: ``wmr up --services simulator,motor-bridge,controller`` — controller -> bridge ->
   pty -> emulated MCU (the firmware's logic) -> motors, as on hardware;
 - direct: ``wmr up --services simulator,controller`` — the simulator takes the wheel commands.
 
@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 
 PY = sys.executable
-STACKS = {"serial": "simulator,motor_bridge,controller", "direct": "simulator,controller"}
+STACKS = {"serial": "simulator,motor-bridge,controller", "direct": "simulator,controller"}
 
 
 def free_port() -> int:

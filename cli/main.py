@@ -17,6 +17,7 @@ from typing import Any
 
 from services.common.settings import add_flag
 from wmr.errors import ConfigError
+from wmr.keys import SERVICE_ALIASES
 from wmr.metrics import format_metrics
 
 EPILOG_EXPERIMENT = """\
@@ -421,7 +422,7 @@ def cmd_paper_figures(a: argparse.Namespace) -> int:
 DELEGATED: dict[str, tuple[str, str]] = {
     "simulator": ("services.simulator.service", "run the real-time simulated robot (plant, motors, camera pose)"),
     "controller": ("services.controller.service", "run the tracking controller service"),
-    "motor_bridge": ("services.motor_bridge.service", "bridge wheel commands to the wheel microcontroller (serial)"),
+    "motor-bridge": ("services.motor_bridge.service", "bridge wheel commands to the wheel microcontroller (serial)"),
     "dashboard": ("dashboard.app", "serve the web dashboard (viser) of a robot"),
     "vision": ("services.vision.service", "run the overhead-camera ArUco tracker (or track a recording offline)"),
     "camera-sim": ("services.vision.camera_sim", "render the simulated overhead camera's frames from sim/truth"),
@@ -442,10 +443,10 @@ def cmd_keys(a: argparse.Namespace) -> int:
     if a.markdown:
         print(markdown(), end="")
         return 0
-    print(f"{'KEY':34s} {'KIND':10s} {'MESSAGE':16s} WRITER; RATE")
+    print(f"{'KEY':34s} {'KIND':10s} {'MESSAGE':16s} WRITERS -> READERS; RATE")
     for k in KEYS:
         schema = k.schema.__name__ if k.schema else "-"
-        print(f"{k.key(a.robot):34s} {k.kind:10s} {schema:16s} {k.writer}; {k.rate}")
+        print(f"{k.key(a.robot):34s} {k.kind:10s} {schema:16s} {k.writer} -> {k.reader}; {k.rate}")
     return 0
 
 
@@ -589,7 +590,7 @@ def build_parser() -> argparse.ArgumentParser:
     ls = sub.add_parser("list", help="list controllers, trajectories and disturbance profiles")
     ls.set_defaults(func=cmd_list)
 
-    k = sub.add_parser("keys", help="list every zenoh key, its writer, rate and message type")
+    k = sub.add_parser("keys", help="list every zenoh key: its writers, readers, rate and message type")
     k.add_argument("--robot", default="<robot>", help="robot name to fill in")
     k.add_argument("--markdown", action="store_true", help="print docs/keys.md")
     k.set_defaults(func=cmd_keys)
@@ -670,6 +671,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in SERVICE_ALIASES:  # an old spelling, kept for one release
+        print(f"wmr: `{argv[0]}` is now `{SERVICE_ALIASES[argv[0]]}`", file=sys.stderr)
+        argv[0] = SERVICE_ALIASES[argv[0]]
     if argv and argv[0] in DELEGATED:
         import importlib
 

@@ -65,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="wmr up",
         description="Start a zenoh router and the simulated stack (simulator with an emulated wheel MCU on a pty, "
-        "camera-sim, vision, motor_bridge, controller) and the dashboard; Ctrl-C stops all. "
+        "camera-sim, vision, motor-bridge, controller) and the dashboard; Ctrl-C stops all. "
         "--services simulator,controller: direct path, the simulator's own poses.",
     )
     p.add_argument("--robot", default=os.environ.get("WMR_ROBOT", "sim"), help="robot name (default sim)")
@@ -102,7 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--mcu",
         choices=("emulator", "simavr"),
         default="emulator",
-        help="the wheel MCU behind motor_bridge: emulator (the firmware's logic in Python, default) or simavr "
+        help="the wheel MCU behind motor-bridge: emulator (the firmware's logic in Python, default) or simavr "
         "(the Uno build of firmware/wmr_dob_fw running in simavr; needs the AVR toolchain and simavr, "
         "see firmware/README.md)",
     )
@@ -129,7 +129,7 @@ class Supervisor:
         self.stopping = False
         log_dir = Path(args.log_dir)
         log_dir.mkdir(parents=True, exist_ok=True)
-        names = [s.strip() for s in args.services.split(",") if s.strip()]
+        names = [keys.service_name(s.strip()) for s in args.services.split(",") if s.strip()]
         if getattr(args, "tuned", None):
             from wmr.tune import load_tuning
 
@@ -139,10 +139,10 @@ class Supervisor:
         #: a crash within this stack, never one of a previous stack unless --resume
         self.stack_id = uuid.uuid4().hex[:12]
         self.dashboard_url = ""  #: where the dashboard serves (from its config file and env), if it runs
-        serial = "simulator" in names and "motor_bridge" in names
+        serial = "simulator" in names and "motor-bridge" in names
         mcu = getattr(args, "mcu", "emulator")
         if mcu == "simavr" and not serial:
-            raise ConfigError("--mcu simavr needs the simulator and motor_bridge in --services (the hardware path)")
+            raise ConfigError("--mcu simavr needs the simulator and motor-bridge in --services (the hardware path)")
         if mcu == "simavr":
             from services.simulator.simavr import build
 
@@ -155,7 +155,7 @@ class Supervisor:
                 argv += ["--serial", "--pty-link", str(self.pty_link)]
                 if mcu == "simavr":
                     argv += ["--mcu", "simavr"]
-            elif name == "motor_bridge":
+            elif name == "motor-bridge":
                 argv += ["--port", str(self.pty_link)]
                 if mcu == "simavr":  # the firmware boots with its own PI gains: send the simulator's design
                     argv += ["--kp", repr(SIM_GAINS[0]), "--ki", repr(SIM_GAINS[1])]
@@ -172,6 +172,9 @@ class Supervisor:
             if name in ("controller", "dashboard") and getattr(args, "tuned", None) is not None:
                 argv += ["--tuned", args.tuned]
             config = Path(args.config_dir) / f"{name}.toml" if args.config_dir else None
+            old = {v: k for k, v in keys.SERVICE_ALIASES.items()}.get(name)
+            if config is not None and not config.exists() and old and (config.parent / f"{old}.toml").exists():
+                config = config.parent / f"{old}.toml"  # a config folder of the previous release
             if config is not None and config.exists():
                 argv += ["--config", str(config)]
             else:

@@ -65,7 +65,7 @@ services:
     profiles: [sim]
     command: [wmr, simulator, --robot, "${WMR_ROBOT:-sim}", --connect, tcp/router:7447,
               --serial, --mcu-listen, "0.0.0.0:5555", --pose-hz, "0", --config, /config/simulator.toml]
-    expose: ["5555"]  # the emulated MCU's serial port, for motor_bridge only: never publish it
+    expose: ["5555"]  # the emulated MCU's serial port, for motor-bridge only: never publish it
     healthcheck:
       <<: *health
       test: [CMD, wmr, health, --connect, tcp/router:7447, --robot, "${WMR_ROBOT:-sim}", simulator]
@@ -87,17 +87,17 @@ services:
       <<: *health
       test: [CMD, wmr, health, --connect, tcp/router:7447, --robot, "${WMR_ROBOT:-sim}", vision]
 
-  motor_bridge:
+  motor-bridge:
     <<: *service
     profiles: [sim]
-    command: [wmr, motor_bridge, --robot, "${WMR_ROBOT:-sim}", --connect, tcp/router:7447,
-              --port, "socket://simulator:5555", --config, /config/motor_bridge.toml]
+    command: [wmr, motor-bridge, --robot, "${WMR_ROBOT:-sim}", --connect, tcp/router:7447,
+              --port, "socket://simulator:5555", --config, /config/motor-bridge.toml]
     depends_on:
       router: {condition: service_healthy}
       simulator: {condition: service_healthy}
     healthcheck:
       <<: *health
-      test: [CMD, wmr, health, --connect, tcp/router:7447, --robot, "${WMR_ROBOT:-sim}", motor_bridge]
+      test: [CMD, wmr, health, --connect, tcp/router:7447, --robot, "${WMR_ROBOT:-sim}", motor-bridge]
 
   # --- the real robot (profile hardware): camera and wheel MCU instead of the simulator --
 
@@ -114,16 +114,16 @@ services:
       <<: *health
       test: [CMD, wmr, health, --connect, tcp/router:7447, --robot, "${WMR_ROBOT:-sim}", vision]
 
-  motor_bridge-serial:
+  motor-bridge-serial:
     <<: *service
     profiles: [hardware]
-    command: [wmr, motor_bridge, --robot, "${WMR_ROBOT:-sim}", --connect, tcp/router:7447,
-              --port, /dev/ttyACM0, --baud, "${WMR_SERIAL_BAUD:-115200}", --config, /config/motor_bridge.toml]
+    command: [wmr, motor-bridge, --robot, "${WMR_ROBOT:-sim}", --connect, tcp/router:7447,
+              --port, /dev/ttyACM0, --baud, "${WMR_SERIAL_BAUD:-115200}", --config, /config/motor-bridge.toml]
     devices: ["${WMR_SERIAL_DEVICE:-/dev/ttyACM0}:/dev/ttyACM0"]
     group_add: ["${WMR_SERIAL_GROUP:-dialout}"]
     healthcheck:
       <<: *health
-      test: [CMD, wmr, health, --connect, tcp/router:7447, --robot, "${WMR_ROBOT:-sim}", motor_bridge]
+      test: [CMD, wmr, health, --connect, tcp/router:7447, --robot, "${WMR_ROBOT:-sim}", motor-bridge]
 
   # --- both stacks --------------------------------------------------------------------------
 

@@ -24,6 +24,7 @@ import zenoh
 from services.common.client import load_zenoh_file, zenoh_error_text
 from services.common.liveliness import alive_services
 from services.common.node import DEFAULT_ROUTER, ZENOH_CONFIG_ENV, ZenohSettings, zenoh_config
+from wmr import keys
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
 
@@ -73,6 +74,7 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     a = p.parse_args(argv)
     if not math.isfinite(a.timeout) or a.timeout <= 0:
         p.error(f"--timeout must be a positive number of seconds, got {a.timeout:g}")
+    a.services = [keys.service_name(s) for s in a.services]
     if a.router and a.services:
         p.error("--router checks the router only: give it without service names")
     bad = [s for s in [a.robot, *a.services] if not _NAME_RE.match(s)]

@@ -119,7 +119,7 @@ def render(snap: dict[str, Any], expect: list[str], robot: str) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
-    expect = [s for s in a.expect.split(",") if s]
+    expect = [keys.service_name(s) for s in a.expect.split(",") if s]
     try:
         session = open_client(a.connect)
     except ConfigError as exc:

@@ -36,7 +36,7 @@ DOCKER = ROOT / "docker"
 HOST_SH = DOCKER / "podman" / "host.sh"
 IMAGE = "localhost/wmr-dob:latest"
 ROBOT = "compose"  # WMR_ROBOT: not "sim", whose runs other stacks on this machine may persist
-SIM = {"router", "simulator", "camera-sim", "vision", "motor_bridge", "controller", "dashboard"}
+SIM = {"router", "simulator", "camera-sim", "vision", "motor-bridge", "controller", "dashboard"}
 FIGURES_FILE = ROOT / "runs" / "compose-test" / "figures.json"
 # The live run, the same inside and outside containers: a circle with the realistic
 # disturbances, measured after the estimator has settled (as the README's live figures).
@@ -190,7 +190,7 @@ def outside(host: dict[str, Any], tmp_path_factory: pytest.TempPathFactory) -> d
     the containers start, so that the two runs never share the cores."""
     folder = tmp_path_factory.mktemp("outside")
     connect = f"tcp/127.0.0.1:{free_port()}"
-    services = "simulator,camera-sim,vision,motor_bridge,controller,dashboard"
+    services = "simulator,camera-sim,vision,motor-bridge,controller,dashboard"
     # the controller's persisted run in a folder of this test's (never another stack's file);
     # the dashboard too, as in the containers, on a free port
     env = {**os.environ, "XDG_STATE_HOME": str(folder / "state")}

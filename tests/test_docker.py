@@ -29,8 +29,8 @@ DOCKER = ROOT / "docker"
 COMPOSE_FILE = DOCKER / "compose.yaml"
 WMR = Path(sys.executable).parent / "wmr"  # the venv's console script
 
-SIM = {"router", "simulator", "camera-sim", "vision", "motor_bridge", "controller", "dashboard"}
-HARDWARE = {"router", "vision-camera", "motor_bridge-serial", "controller", "dashboard"}
+SIM = {"router", "simulator", "camera-sim", "vision", "motor-bridge", "controller", "dashboard"}
+HARDWARE = {"router", "vision-camera", "motor-bridge-serial", "controller", "dashboard"}
 
 
 # --- the compose binary ---------------------------------------------------------------------
@@ -195,8 +195,8 @@ def test_each_profile_runs_every_service_of_its_stack_once() -> None:
             token_of(wmr_argv(s["command"])[1]) for n, s in project(profile)["services"].items() if n != "router"
         )
 
-    assert tokens("sim") == sorted(["simulator", "camera-sim", "vision", "motor_bridge", "controller", "dashboard"])
-    assert tokens("hardware") == sorted(["vision", "motor_bridge", "controller", "dashboard"])
+    assert tokens("sim") == sorted(["simulator", "camera-sim", "vision", "motor-bridge", "controller", "dashboard"])
+    assert tokens("hardware") == sorted(["vision", "motor-bridge", "controller", "dashboard"])
 
 
 def test_the_simulated_stack_is_what_wmr_up_runs(tmp_path: Path) -> None:
@@ -217,10 +217,10 @@ def test_the_simulated_stack_is_what_wmr_up_runs(tmp_path: Path) -> None:
     )
     services = project("sim")["services"]
     ours = {wmr_argv(s["command"])[1]: (n, options(wmr_argv(s["command"])[2:])) for n, s in services.items()}
-    replaced = {"simulator": {"--pty-link"}, "motor_bridge": {"--port"}}
+    replaced = {"simulator": {"--pty-link"}, "motor-bridge": {"--port"}}
     extras = {
         "simulator": {"--mcu-listen", "--config"},
-        "motor_bridge": {"--port", "--config"},
+        "motor-bridge": {"--port", "--config"},
         "controller": {"--config", "--state-file"},
         "dashboard": {"--host", "--port", "--runs-dir"},
     }
@@ -237,10 +237,10 @@ def test_the_simulated_stack_is_what_wmr_up_runs(tmp_path: Path) -> None:
     # the serial link: the bridge opens what the simulator serves, on the compose network only
     host, _, port = str(ours["simulator"][1]["--mcu-listen"]).rpartition(":")
     assert host == "0.0.0.0" and ours["simulator"][1]["--serial"] is True
-    assert ours["motor_bridge"][1]["--port"] == f"socket://simulator:{port}"
+    assert ours["motor-bridge"][1]["--port"] == f"socket://simulator:{port}"
     assert port in [str(p) for p in services["simulator"]["expose"]]
     assert "ports" not in services["simulator"]
-    assert "simulator" in services["motor_bridge"]["depends_on"]
+    assert "simulator" in services["motor-bridge"]["depends_on"]
 
 
 def test_the_services_accept_the_mounted_config_files() -> None:
@@ -255,7 +255,7 @@ def test_the_services_accept_the_mounted_config_files() -> None:
 
     for name, svc in all_services().items():
         argv = local(wmr_argv(svc["command"]))
-        module = {"simulator": simulator, "controller": controller, "motor_bridge": bridge}.get(argv[1])
+        module = {"simulator": simulator, "controller": controller, "motor-bridge": bridge}.get(argv[1])
         if module is None:
             continue
         a = module.build_parser().parse_args(argv[2:])
@@ -314,23 +314,23 @@ def _devices(svc: dict[str, Any]) -> dict[str, str]:
 def test_the_hardware_profile_passes_the_camera_and_the_serial_device() -> None:
     hw = project("hardware")["services"]
     camera = options(wmr_argv(hw["vision-camera"]["command"])[2:])
-    serial = options(wmr_argv(hw["motor_bridge-serial"]["command"])[2:])
+    serial = options(wmr_argv(hw["motor-bridge-serial"]["command"])[2:])
     assert _devices(hw["vision-camera"]) == {"/dev/video0": "/dev/video0"} and camera["--source"] == "/dev/video0"
     assert (
-        _devices(hw["motor_bridge-serial"]) == {"/dev/ttyACM0": "/dev/ttyACM0"} and serial["--port"] == "/dev/ttyACM0"
+        _devices(hw["motor-bridge-serial"]) == {"/dev/ttyACM0": "/dev/ttyACM0"} and serial["--port"] == "/dev/ttyACM0"
     )
     assert camera["--calibration"] == "/config/camera.yaml"
-    assert hw["vision-camera"]["group_add"] == ["video"] and hw["motor_bridge-serial"]["group_add"] == ["dialout"]
+    assert hw["vision-camera"]["group_add"] == ["video"] and hw["motor-bridge-serial"]["group_add"] == ["dialout"]
     env = {
         "WMR_SERIAL_DEVICE": "/dev/serial/by-id/usb-wmr",
         "WMR_SERIAL_GROUP": "20",
         "WMR_CAMERA_DEVICE": "/dev/video2",
     }
     custom = normalized("hardware", env=env)["services"]
-    assert _devices(custom["motor_bridge-serial"]) == {"/dev/ttyACM0": "/dev/serial/by-id/usb-wmr"}
+    assert _devices(custom["motor-bridge-serial"]) == {"/dev/ttyACM0": "/dev/serial/by-id/usb-wmr"}
     assert _devices(custom["vision-camera"]) == {"/dev/video0": "/dev/video2"}
-    assert custom["motor_bridge-serial"]["group_add"] == ["20"]
-    for name in ("simulator", "camera-sim", "vision", "motor_bridge"):
+    assert custom["motor-bridge-serial"]["group_add"] == ["20"]
+    for name in ("simulator", "camera-sim", "vision", "motor-bridge"):
         assert name not in hw
     for svc in project("sim")["services"].values():
         assert not svc.get("devices")
@@ -519,7 +519,7 @@ def test_the_readme_commands_exist() -> None:
     for argv in [a for block in readme_commands() for c in block for a in wmr_invocations(c)] + inline_wmr_commands():
         sub = argv[2] if argv[1] in ("calibrate", "markers", "campaign") and len(argv) > 2 else ""
         used.add(tuple(filter(None, (argv[1], sub))))
-    assert {("campaign", "run"), ("experiment",), ("motor_bridge",), ("status",), ("health",)} <= used
+    assert {("campaign", "run"), ("experiment",), ("motor-bridge",), ("status",), ("health",)} <= used
     for command, r in help_of(*used).items():
         assert r.returncode == 0, (command, r.stderr)
     names = set(all_services())
@@ -714,7 +714,7 @@ def test_the_readme_live_campaign_runs_from_a_container() -> None:
 
 def test_the_readme_probe_uses_the_services_baud_rate(tmp_path: Path) -> None:
     """Hardware step 0: the .env lines and the probe's --baud, run by sh in a copy of this
-    folder with another rate, give the rate compose gives motor_bridge-serial."""
+    folder with another rate, give the rate compose gives motor-bridge-serial."""
     block = next(b for b in readme_blocks() if "--probe" in b)
     probe = next(
         a for c in next(cs for cs in readme_commands() if any("--probe" in c for c in cs)) for a in wmr_invocations(c)
@@ -730,7 +730,7 @@ def test_the_readme_probe_uses_the_services_baud_rate(tmp_path: Path) -> None:
     script = f'{setup}{assign[0]}\nprintf %s "$WMR_SERIAL_BAUD"'
     r = subprocess.run(["sh", "-eu", "-c", script], cwd=folder, capture_output=True, text=True, timeout=30)
     assert r.returncode == 0 and r.stdout == "57600", (r.stdout, r.stderr)
-    svc = normalized(file=folder / "compose.yaml")["services"]["motor_bridge-serial"]
+    svc = normalized(file=folder / "compose.yaml")["services"]["motor-bridge-serial"]
     assert options(wmr_argv(svc["command"])[2:])["--baud"] == "57600"
 
 

@@ -275,7 +275,7 @@ def test_a_host_that_reconnects_is_answered_and_the_bridge_probes_the_real_binar
     finally:
         second.close()
     for _ in range(2):  # the bridge's --probe, twice: each a fresh connection and handshake
-        out = subprocess.run([PY, "-m", "cli", "motor_bridge", "--probe", "--port", str(fw.link)],
+        out = subprocess.run([PY, "-m", "cli", "motor-bridge", "--probe", "--port", str(fw.link)],
                              capture_output=True, text=True, timeout=60)  # fmt: skip
         assert out.returncode == 0, out.stderr
         assert "wmr-dob" in out.stdout and "protocol v1" in out.stdout and "38300 ticks/rev" in out.stdout
@@ -383,11 +383,11 @@ def test_wmr_up_mcu_simavr_runs_the_firmware_behind_the_bridge(tmp_path: Path) -
     assert build_parser().parse_args(["--mcu", "simavr"]).mcu == "simavr"
     base = {"robot": "sim", "listen": "tcp/127.0.0.1:7447", "log_dir": str(tmp_path / "logs"), "config_dir": None,
             "no_status": False, "max_backoff": 30.0, "mcu": "simavr"}  # fmt: skip
-    sup = Supervisor(Namespace(**base, services="simulator,motor_bridge,controller"))
-    sim, bridge = sup.children["simulator"].argv, sup.children["motor_bridge"].argv
+    sup = Supervisor(Namespace(**base, services="simulator,motor-bridge,controller"))
+    sim, bridge = sup.children["simulator"].argv, sup.children["motor-bridge"].argv
     assert sim[sim.index("--mcu") + 1] == "simavr" and "--serial" in sim
     assert sim[sim.index("--pty-link") + 1] == bridge[bridge.index("--port") + 1]
     assert float(bridge[bridge.index("--kp") + 1]) == SIM_GAINS[0] == GAINS[0]
     assert float(bridge[bridge.index("--ki") + 1]) == SIM_GAINS[1] == GAINS[1]
-    with pytest.raises(ConfigError, match="needs the simulator and motor_bridge"):
+    with pytest.raises(ConfigError, match="needs the simulator and motor-bridge"):
         Supervisor(Namespace(**base, services="simulator,controller"))

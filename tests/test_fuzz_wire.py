@@ -34,11 +34,11 @@ ROBOT = "fuzz"
 pytestmark = pytest.mark.realtime
 SEED = 12
 N_PAYLOADS = 10_000
-SERVICES = ("simulator", "motor_bridge", "controller", "camera-sim", "vision", "dashboard")
+SERVICES = ("simulator", "motor-bridge", "controller", "camera-sim", "vision", "dashboard")
 
 #: what the services subscribe to (grep `subscribe(`) and answer (grep `queryable(`), with types
 SUBSCRIBED: dict[str, type[m.Message] | None] = {
-    "wheels/cmd": m.WheelCommandMsg,  # motor_bridge (the simulator too, without --serial)
+    "wheels/cmd": m.WheelCommandMsg,  # motor-bridge (the simulator too, without --serial)
     "wheels/state": m.WheelState,  # controller
     "pose": m.PoseMsg,  # controller
     "sim/truth": m.SimTruth,  # camera-sim
@@ -223,7 +223,7 @@ def stack(
     pty = tmp_path / "mcu-pty"
     argv = {
         "simulator": [*common, "--serial", "--pty-link", str(pty), "--pose-hz", "0"],
-        "motor_bridge": [*common, "--port", str(pty)],
+        "motor-bridge": [*common, "--port", str(pty)],
         "controller": [*common, "--state-file", str(tmp_path / "controller.json")],
         "camera-sim": [*common, "--rate", "5", "--width", "480", "--height", "270"],  # light: 2 shared cores
         "vision": [*common, "--source", f"zenoh:{keys.key(ROBOT, 'camera/frame')}"],
@@ -406,7 +406,7 @@ def test_every_query_is_answered_even_when_its_handler_fails(zenoh_router: str, 
             stop = asyncio.Event()
             loop = asyncio.get_running_loop()
             stop_loop.append(lambda: loop.call_soon_threadsafe(stop.set))
-            await serve("svc", ROBOT, ZenohSettings(connect=(zenoh_router,)), body, stop)
+            await serve("controller", ROBOT, ZenohSettings(connect=(zenoh_router,)), body, stop)
 
         asyncio.run(main())
 
@@ -426,10 +426,10 @@ def test_every_query_is_answered_even_when_its_handler_fails(zenoh_router: str, 
         assert '"ok":false' in text and "nested deeper than the limit of 16" in text, text
         # a publisher never sends what the receivers' schema refuses: dropped and counted
         node = nodes[0]
-        put = node.publisher("pose")
-        put(m.PoseMsg(stamp=time.time(), x=1e9))
-        put(m.PoseMsg(stamp=time.time(), x=math.nan))
-        assert node.unsent[keys.key(ROBOT, "pose")] == 2
+        put = node.publisher("reference")  # one of the controller's keys
+        put(m.Reference(stamp=time.time(), t_run=0.0, x=1e9, y=0.0, vx=0.0, vy=0.0))
+        put(m.Reference(stamp=time.time(), t_run=0.0, x=math.nan, y=0.0, vx=0.0, vy=0.0))
+        assert node.unsent[keys.key(ROBOT, "reference")] == 2
     finally:
         stop_loop[0]()
         t.join(10)

@@ -138,7 +138,7 @@ def emulator(tmp_path: Path) -> Iterator[Emulator]:
 
 
 def probe(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([PY, "-m", "cli", "motor_bridge", "--probe", *args], capture_output=True, text=True,
+    return subprocess.run([PY, "-m", "cli", "motor-bridge", "--probe", *args], capture_output=True, text=True,
                           timeout=30)  # fmt: skip
 
 
@@ -239,7 +239,7 @@ def test_bridge_limits_times_out_watches_the_controller_and_reports_health(
     zenoh_router: str, zenoh_client: zenoh.Session, emulator: Emulator, tmp_path: Path
 ) -> None:
     tap = tap_of(zenoh_client)
-    bridge = spawn(["motor_bridge", "--robot", ROBOT, "--connect", zenoh_router, "--port", str(emulator.link)],
+    bridge = spawn(["motor-bridge", "--robot", ROBOT, "--connect", zenoh_router, "--port", str(emulator.link)],
                    tmp_path / "bridge.log")  # fmt: skip
     token = zenoh_client.liveliness().declare_token(keys.alive_key(ROBOT, "controller"))
     pub = zenoh_client.declare_publisher(keys.key(ROBOT, "wheels/cmd"))
@@ -298,7 +298,7 @@ def test_full_serial_path_tracks_estops_and_survives_an_unplug(
     procs = [
         spawn(["simulator", *common, "--serial", "--pty-link", str(link), "--disturbance", "realistic"],
               tmp_path / "simulator.log"),
-        spawn(["motor_bridge", *common, "--port", str(link)], tmp_path / "bridge.log"),
+        spawn(["motor-bridge", *common, "--port", str(link)], tmp_path / "bridge.log"),
         spawn(["controller", *common, "--state-file", str(tmp_path / "ctl.json"), "--pose-source", "sim-camera"],
               tmp_path / "controller.log"),
     ]  # fmt: skip
@@ -439,7 +439,7 @@ def test_a_wheels_cmd_flood_does_not_flood_the_serial_link(
 ) -> None:
     emu = StatsEmulator(tmp_path)
     tap = tap_of(zenoh_client)
-    bridge = spawn(["motor_bridge", "--robot", ROBOT, "--connect", zenoh_router, "--port", str(emu.link)],
+    bridge = spawn(["motor-bridge", "--robot", ROBOT, "--connect", zenoh_router, "--port", str(emu.link)],
                    tmp_path / "bridge.log")  # fmt: skip
     token = zenoh_client.liveliness().declare_token(keys.alive_key(ROBOT, "controller"))
     pub = zenoh_client.declare_publisher(
@@ -496,7 +496,7 @@ def test_impossible_feedback_is_dropped_counted_and_logged_once_a_second(
     )
     tap = tap_of(zenoh_client)
     log = tmp_path / "bridge.log"
-    bridge = spawn(["motor_bridge", "--robot", ROBOT, "--connect", zenoh_router, "--port", str(emu.link)], log)
+    bridge = spawn(["motor-bridge", "--robot", ROBOT, "--connect", zenoh_router, "--port", str(emu.link)], log)
     try:
         t0 = time.time()
         tap.wait("bridge/health", lambda h: h.state == "connected", t0, 20, "bridge connected")

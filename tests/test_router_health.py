@@ -122,9 +122,9 @@ def test_health_follows_the_liveliness_tokens(zenoh_router: str, zenoh_client: z
             wait_until(functools.partial(service_alive, zenoh_client, ROBOT, s), 5, f"{s}'s token")
         r = health(zenoh_router, "simulator", "controller")
         assert r.returncode == 0 and r.stdout.startswith("ok: simulator, controller alive"), (r.stdout, r.stderr)
-        r = health(zenoh_router, "simulator", "vision", "motor_bridge")
+        r = health(zenoh_router, "simulator", "vision", "motor-bridge")
         assert r.returncode == 1, r.stdout
-        assert "no liveliness token for vision, motor_bridge (alive: controller, simulator)" in r.stderr, r.stderr
+        assert "no liveliness token for vision, motor-bridge (alive: controller, simulator)" in r.stderr, r.stderr
         assert health(zenoh_router, "--robot", "other", "simulator").returncode == 1  # another robot's services
         tokens.pop("simulator").undeclare()
         wait_until(lambda: not service_alive(zenoh_client, ROBOT, "simulator"), 5, "the token to go")
@@ -551,7 +551,7 @@ def processes() -> Iterator[list[subprocess.Popen[bytes]]]:
 def test_the_bridge_drives_the_simulators_mcu_over_tcp(
     zenoh_router: str, zenoh_client: zenoh.Session, processes: list[subprocess.Popen[bytes]], tmp_path: Path
 ) -> None:
-    """The compose stack's serial link: simulator --mcu-listen, motor_bridge --port socket://."""
+    """The compose stack's serial link: simulator --mcu-listen, motor-bridge --port socket://."""
     mcu = f"127.0.0.1:{free_port()}"
     common = ["--robot", ROBOT, "--connect", zenoh_router]
     with open(tmp_path / "simulator.log", "wb") as log:
@@ -561,7 +561,7 @@ def test_the_bridge_drives_the_simulators_mcu_over_tcp(
             )
         )
     wait_until(lambda: service_alive(zenoh_client, ROBOT, "simulator"), 30, "the simulator")
-    probe = wmr("motor_bridge", "--probe", "--port", f"socket://{mcu}")
+    probe = wmr("motor-bridge", "--probe", "--port", f"socket://{mcu}")
     assert probe.returncode == 0 and "firmware 'wmr-sim'" in probe.stdout, probe.stderr
 
     lock = threading.Lock()
@@ -584,12 +584,12 @@ def test_the_bridge_drives_the_simulators_mcu_over_tcp(
         with open(tmp_path / "bridge.log", "wb") as log:
             processes.append(
                 subprocess.Popen(
-                    wmr_command("motor_bridge", *common, "--port", f"socket://{mcu}"), stdout=log, stderr=log, env=env()
+                    wmr_command("motor-bridge", *common, "--port", f"socket://{mcu}"), stdout=log, stderr=log, env=env()
                 )
             )
         wait_until(lambda: (h := latest()) is not None and h.state == "connected", 30, "the bridge connected")
         assert latest().firmware == "wmr-sim" and latest().port == f"socket://{mcu}"
-        assert wmr("health", "--connect", zenoh_router, "--robot", ROBOT, "simulator", "motor_bridge").returncode == 0
+        assert wmr("health", "--connect", zenoh_router, "--robot", ROBOT, "simulator", "motor-bridge").returncode == 0
 
         unplugged = threading.Event()
         replies: list[Any] = []

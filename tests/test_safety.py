@@ -53,7 +53,7 @@ def stack(tmp_path: Path) -> Iterator[dict[str, Any]]:
     argv = {
         "router": ["router", "--listen", endpoint],
         "simulator": ["simulator", *common, "--serial", "--pty-link", str(pty), "--disturbance", "realistic"],
-        "motor_bridge": ["motor_bridge", *common, "--port", str(pty)],
+        "motor-bridge": ["motor-bridge", *common, "--port", str(pty)],
         "controller": [
             "controller", *common, "--state-file", str(tmp_path / "controller.json"), "--pose-source", "sim-camera",
         ],
@@ -75,12 +75,12 @@ def stack(tmp_path: Path) -> Iterator[dict[str, Any]]:
                 if time.monotonic() > deadline or procs["router"].poll() is not None:
                     raise
                 time.sleep(0.2)
-        for name in ("simulator", "motor_bridge", "controller"):
+        for name in ("simulator", "motor-bridge", "controller"):
             start(name)
             wait_until(lambda n=name: service_alive(session, ROBOT, n), 30, f"{name} alive")
         yield {"endpoint": endpoint, "session": session, "procs": procs, "start": start, "dir": tmp_path}
     finally:
-        for name in ("controller", "motor_bridge", "simulator"):
+        for name in ("controller", "motor-bridge", "simulator"):
             if name in procs:
                 stop_process(procs[name])
         if session is not None:
@@ -244,7 +244,7 @@ def covered_seconds(out: Path) -> set[int]:
     return {int(float(r.split(",")[0])) for r in rows}
 
 
-@pytest.mark.parametrize("victim", ["controller", "motor_bridge"])
+@pytest.mark.parametrize("victim", ["controller", "motor-bridge"])
 def test_a_service_killed_during_a_live_run_is_an_outage_in_its_results(stack: dict[str, Any], victim: str) -> None:
     """kill -9 of the controller or the bridge mid-run, restarted 1 s later as `wmr up` would:
     the run resumes (a crash, not a clean stop), and metrics.json has the outage; --strict
@@ -295,7 +295,7 @@ def test_the_stack_killed_during_a_live_run_ends_it_and_keeps_the_recording(stac
     assert run.returncode == 3, stdout + stderr
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["interrupted"] is True and "stack disappeared" in metrics["interrupt_cause"]
-    assert {o["service"] for o in metrics["outages"]} >= {"controller", "motor_bridge", "simulator"}
+    assert {o["service"] for o in metrics["outages"]} >= {"controller", "motor-bridge", "simulator"}
     assert took < 20  # the client notices the lost router within zenoh's lease; the run ends then
     seconds = covered_seconds(out)
     assert set(range(1, 4)) <= seconds  # every second before the fault is in the time series

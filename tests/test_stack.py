@@ -162,7 +162,7 @@ def test_wmr_up_starts_supervises_and_stops(tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     up = subprocess.Popen(
         [sys.executable, "-m", "cli", "up", "--robot", ROBOT, "--listen", endpoint, "--no-status",
-         "--services", "simulator,motor_bridge,controller",
+         "--services", "simulator,motor-bridge,controller",
          "--log-dir", str(tmp_path / "logs")],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )  # fmt: skip
@@ -177,7 +177,7 @@ def test_wmr_up_starts_supervises_and_stops(tmp_path: Path) -> None:
         )
         ok = subprocess.run(
             [sys.executable, "-m", "cli", "status", "--robot", ROBOT, "--connect", endpoint,
-             "--expect", "simulator,motor_bridge,controller"],
+             "--expect", "simulator,motor-bridge,controller"],
             capture_output=True, text=True, timeout=30,
         )  # fmt: skip
         assert ok.returncode == 0, ok.stdout + ok.stderr

@@ -74,7 +74,7 @@ def test_a_busy_core_slows_the_camera_but_the_wheels_do_not_swing(tmp_path: Path
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "XDG_STATE_HOME": str(tmp_path / "state")}
     up = subprocess.Popen(
         [sys.executable, "-m", "cli", "up", "--robot", "busy", "--listen", endpoint, "--no-status",
-         "--services", "simulator,camera-sim,vision,motor_bridge,controller", "--log-dir", str(tmp_path / "logs")],
+         "--services", "simulator,camera-sim,vision,motor-bridge,controller", "--log-dir", str(tmp_path / "logs")],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
     )  # fmt: skip
     hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
@@ -83,7 +83,7 @@ def test_a_busy_core_slows_the_camera_but_the_wheels_do_not_swing(tmp_path: Path
         time.sleep(1.0)
         session = zenoh.open(zenoh_config(ZenohSettings(connect=(endpoint,))))
         try:
-            for name in ("simulator", "camera-sim", "vision", "motor_bridge", "controller"):
+            for name in ("simulator", "camera-sim", "vision", "motor-bridge", "controller"):
                 wait_until(lambda n=name: service_alive(session, "busy", n), 60, f"{name} alive")
         finally:
             session.close()

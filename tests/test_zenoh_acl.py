@@ -23,7 +23,7 @@ from wmr.messages import CommandReply, Empty, PoseMsg, WheelCommandMsg, decode, 
 ROOT = Path(__file__).resolve().parents[1]
 ACL = ROOT / "docker" / "zenoh" / "router-acl.json5"
 ROBOT = "acl"
-USERS = ("vision", "controller", "simulator", "motor_bridge", "camera-sim", "dashboard", "cli", "recorder")
+USERS = ("vision", "controller", "simulator", "motor-bridge", "camera-sim", "dashboard", "cli", "recorder")
 
 
 @pytest.fixture
@@ -68,15 +68,15 @@ def test_only_the_right_user_publishes_pose_and_wheels_cmd_and_asks_commands(
     acl_router: tuple[str, dict[str, str]],
 ) -> None:
     endpoint, pw = acl_router
-    s = {u: login(endpoint, u, pw[u]) for u in ("vision", "controller", "dashboard", "cli", "recorder", "motor_bridge")}
+    s = {u: login(endpoint, u, pw[u]) for u in ("vision", "controller", "dashboard", "cli", "recorder", "motor-bridge")}
     # the readers in sessions of their own: a session delivers its own puts to itself, router or not
-    s["controller-rx"], s["motor_bridge-rx"] = (
+    s["controller-rx"], s["motor-bridge-rx"] = (
         login(endpoint, "controller", pw["controller"]),
-        login(endpoint, "motor_bridge", pw["motor_bridge"]),
+        login(endpoint, "motor-bridge", pw["motor-bridge"]),
     )
     try:
         poses = Inbox(s["controller-rx"], "pose")  # the controller reads poses
-        cmds = Inbox(s["motor_bridge-rx"], "wheels/cmd")  # the bridge reads wheel commands
+        cmds = Inbox(s["motor-bridge-rx"], "wheels/cmd")  # the bridge reads wheel commands
         served: list[str] = []
 
         def on_stop(q: zenoh.Query) -> None:
@@ -96,12 +96,12 @@ def test_only_the_right_user_publishes_pose_and_wheels_cmd_and_asks_commands(
         wait_until(lambda: put("controller", "wheels/cmd", good_cmd) or cmds.has(good_cmd), 10, "controller's command")
         # a forged pose and wheel command from every other user: none arrives
         forged: list[tuple[str, bytes]] = []
-        for user in ("controller", "dashboard", "cli", "recorder", "motor_bridge"):
+        for user in ("controller", "dashboard", "cli", "recorder", "motor-bridge"):
             data = encode(PoseMsg(stamp=time.time(), x=3.0, y=3.0, source=f"forged by {user}"))
             forged.append(("pose", data))
             for _ in range(5):
                 put(user, "pose", data)
-        for user in ("vision", "dashboard", "cli", "recorder", "motor_bridge"):
+        for user in ("vision", "dashboard", "cli", "recorder", "motor-bridge"):
             data = encode(WheelCommandMsg(stamp=time.time(), right=9.0, left=-9.0, reason=f"forged by {user}"))
             forged.append(("wheels/cmd", data))
             for _ in range(5):
@@ -128,7 +128,7 @@ def test_only_the_right_user_publishes_pose_and_wheels_cmd_and_asks_commands(
             replies = ask(user)
             assert replies and decode(CommandReply, replies[0].ok.payload.to_bytes()).ok, user
         n_served = len(served)
-        for user in ("vision", "recorder", "motor_bridge"):
+        for user in ("vision", "recorder", "motor-bridge"):
             assert ask(user) == [], user
         assert len(served) == n_served  # the refused queries never reached the controller
         print(
@@ -167,7 +167,7 @@ def test_the_stack_runs_under_the_acl_and_an_operator_drives_it(
     pty = tmp_path / "mcu-pty"
     argv = {
         "simulator": ["--serial", "--pty-link", str(pty), "--pose-hz", "0"],
-        "motor_bridge": ["--port", str(pty)],
+        "motor-bridge": ["--port", str(pty)],
         "controller": ["--state-file", str(tmp_path / "controller.json")],
         "camera-sim": ["--rate", "10", "--width", "640", "--height", "360"],
         "vision": ["--source", f"zenoh:{keys.key(ROBOT, 'camera/frame')}"],

@@ -1,4 +1,4 @@
-"""Every zenoh key expression of a robot, who writes it, how often, and its message type.
+"""Every zenoh key expression of a robot, who writes it, who reads it, how often, and its message type.
 
 ``wmr keys`` prints this table and ``docs/keys.md`` is generated from it (a test checks they
 agree), so the documentation cannot drift from the code.
@@ -10,15 +10,42 @@ from dataclasses import dataclass
 from typing import Any
 
 from wmr import messages as m
+from wmr.errors import ConfigError
 
 PREFIX = "wmr"
+
+
+#: The processes that hold a zenoh node of a robot (``services.common.node.serve(name, ...)``):
+#: each may declare only what its rows of :data:`KEYS` give it, else it fails at start.
+SERVICES: tuple[str, ...] = (
+    "simulator", "camera-sim", "vision", "motor-bridge", "controller", "dashboard", "recorder", "replay",
+)  # fmt: skip
+#: Old service names still understood where a user names a service (``wmr motor_bridge``,
+#: ``wmr up --services``, ``wmr status --expect``, ``wmr health``), for one release.
+SERVICE_ALIASES: dict[str, str] = {"motor_bridge": "motor-bridge"}
+
+
+def service_name(name: str) -> str:
+    """A service's name as the table spells it (an old spelling translated)."""
+    return SERVICE_ALIASES.get(name, name)
+
+
+#: Command-line clients that talk to a robot's keys without a node of their own (listed in the
+#: table for who reads what; nothing checks them at run time): ``wmr experiment/campaign --live``,
+#: ``wmr status``, ``wmr health``, ``wmr up`` and ``wmr camera-ab``.
+CLIENTS: tuple[str, ...] = ("live-run", "status", "health", "up", "camera-ab")
+#: Taps: the recorder reads every pub key of a robot and replay writes the keys of its recording
+#: back (both by wildcard); the table does not list them per key.
+TAPS: dict[str, str] = {"recorder": "read", "replay": "write"}
+EVERY_SERVICE = ("*",)
 
 
 @dataclass(frozen=True)
 class KeySpec:
     suffix: str  #: key below ``wmr/<robot>/``
     kind: str  #: "pub" (put/subscribe), "query" (queryable: request -> CommandReply), "liveliness"
-    writer: str  #: the service that writes it (or answers it)
+    writers: tuple[str, ...]  #: who puts it (pub) or answers it (query); ("*",) = every service
+    readers: tuple[str, ...]  #: who subscribes to it (pub) or sends it (query)
     rate: str  #: how often
     schema: type[m.Message] | None  #: payload type (request type for queries)
     what: str
@@ -26,47 +53,70 @@ class KeySpec:
     def key(self, robot: str) -> str:
         return f"{PREFIX}/{robot}/{self.suffix}"
 
+    @property
+    def writer(self) -> str:
+        return "every service" if self.writers == EVERY_SERVICE else ", ".join(self.writers)
 
+    @property
+    def reader(self) -> str:
+        return "every service" if self.readers == EVERY_SERVICE else ", ".join(self.readers) or "-"
+
+    def allows(self, service: str, role: str) -> bool:
+        """May ``service`` take ``role`` ("write": put or answer; "read": subscribe or ask) on this key?"""
+        names = self.writers if role == "write" else self.readers
+        return names == EVERY_SERVICE or service in names or TAPS.get(service) == role
+
+
+_CMD_ASKERS = ("dashboard", "live-run")
 KEYS: tuple[KeySpec, ...] = (
-    KeySpec("pose", "pub", "vision (or the simulator with --pose-hz > 0)", "camera rate, 30 Hz default", m.PoseMsg,
-            "pose of M, stamped at capture; marker_lost when not seen"),
-    KeySpec("wheels/cmd", "pub", "controller",
+    KeySpec("pose", "pub", ("vision", "simulator"), ("controller", "dashboard", "live-run", "camera-ab"),
+            "camera rate, 30 Hz default", m.PoseMsg,
+            "pose of M, stamped at capture; marker_lost when not seen (the simulator writes it only with "
+            "--pose-hz > 0)"),
+    KeySpec("wheels/cmd", "pub", ("controller",), ("motor-bridge", "simulator", "dashboard", "live-run", "status"),
             "once per wheels/state while running (once per pose with --estimator none), 10 Hz zeros otherwise",
-            m.WheelCommandMsg, "wheel-speed set-points"),
-    KeySpec("wheels/state", "pub", "motor_bridge (simulator without --serial)", "100 Hz (MCU feedback rate)",
-            m.WheelState, "measured wheel speeds, encoder angles, set-points and voltages"),
-    KeySpec("bridge/health", "pub", "motor_bridge", "2 Hz and on every link change", m.BridgeHealth,
+            m.WheelCommandMsg, "wheel-speed set-points (the simulator takes them only without --serial)"),
+    KeySpec("wheels/state", "pub", ("motor-bridge", "simulator"), ("controller", "dashboard", "live-run", "status"),
+            "100 Hz (MCU feedback rate)", m.WheelState,
+            "measured wheel speeds, encoder angles, set-points and voltages (the simulator writes them only "
+            "without --serial)"),
+    KeySpec("bridge/health", "pub", ("motor-bridge",), ("dashboard", "live-run", "status"),
+            "2 Hz and on every link change", m.BridgeHealth,
             "serial link: state, round-trip time, CRC errors, dropped frames, reconnects"),
-    KeySpec("controller/status", "pub", "controller", "with each command while running, 10 Hz otherwise",
-            m.ControllerStatusMsg, "e, e1 used, d_hat, state and why; the pose used, camera latency, gate, slip"),
-    KeySpec("reference", "pub", "controller", "with each command while running", m.Reference,
-            "the desired point D at the time the step was for"),
-    KeySpec("vision/stats", "pub", "vision", "every 2 s", m.CameraStats,
+    KeySpec("controller/status", "pub", ("controller",), ("dashboard", "live-run", "status"),
+            "with each command while running, 10 Hz otherwise", m.ControllerStatusMsg,
+            "e, e1 used, d_hat, state and why; the pose used, camera latency, gate, slip"),
+    KeySpec("reference", "pub", ("controller",), ("dashboard", "live-run"), "with each command while running",
+            m.Reference, "the desired point D at the time the step was for"),
+    KeySpec("vision/stats", "pub", ("vision",), (), "every 2 s", m.CameraStats,
             "the camera's measured rate, latency and (marker standing still) pose noise: figures for wmr tune"),
-    KeySpec("sim/truth", "pub", "simulator", "100 Hz", m.SimTruth, "true pose, wheel speeds, slips, payload"),
-    KeySpec("camera/frame", "pub", "camera-sim (a camera driver on hardware)", "camera rate, 30 Hz default", None,
+    KeySpec("sim/truth", "pub", ("simulator",), ("camera-sim", "dashboard", "live-run", "camera-ab"), "100 Hz",
+            m.SimTruth, "true pose, wheel speeds, slips, payload"),
+    KeySpec("camera/frame", "pub", ("camera-sim",), ("vision",), "camera rate, 30 Hz default", None,
             "a camera frame: one JSON header line (stamp, seq, width, height, encoding, source), newline, "
-            "image bytes (services/vision/frames.py)"),
-    KeySpec("controller/start", "query", "controller", "on demand", m.StartRequest,
+            "image bytes (services/vision/frame_wire.py); on hardware a camera driver writes it"),
+    KeySpec("controller/start", "query", ("controller",), _CMD_ASKERS, "on demand", m.StartRequest,
             "start a run: trajectory, controller and their parameters"),
-    KeySpec("controller/stop", "query", "controller", "on demand", m.StopRequest,
+    KeySpec("controller/stop", "query", ("controller",), _CMD_ASKERS, "on demand", m.StopRequest,
             "stop the run (only the one named by run_id, if given), wheels to zero"),
-    KeySpec("controller/estop", "query", "controller", "on demand", m.StopRequest,
+    KeySpec("controller/estop", "query", ("controller",), _CMD_ASKERS, "on demand", m.StopRequest,
             "emergency stop: zero command until controller/clear"),
-    KeySpec("controller/clear", "query", "controller", "on demand", m.Empty, "clear an emergency stop"),
-    KeySpec("controller/gains", "query", "controller", "on demand", m.SetGains,
+    KeySpec("controller/clear", "query", ("controller",), _CMD_ASKERS, "on demand", m.Empty,
+            "clear an emergency stop"),
+    KeySpec("controller/gains", "query", ("controller",), _CMD_ASKERS, "on demand", m.SetGains,
             "change controller parameters (lambda1, lambda2, L1, L2, delta, ...)"),
-    KeySpec("sim/reset", "query", "simulator", "on demand", m.ResetPose,
+    KeySpec("sim/reset", "query", ("simulator",), (*_CMD_ASKERS, "camera-ab"), "on demand", m.ResetPose,
             "put the robot at rest at a pose, restart simulated time"),
-    KeySpec("sim/payload", "query", "simulator", "on demand", m.SetPayload, "payload carried from now on"),
-    KeySpec("sim/disturbance", "query", "simulator", "on demand", m.SetDisturbance,
+    KeySpec("sim/payload", "query", ("simulator",), _CMD_ASKERS, "on demand", m.SetPayload,
+            "payload carried from now on"),
+    KeySpec("sim/disturbance", "query", ("simulator",), _CMD_ASKERS, "on demand", m.SetDisturbance,
             "disturbance profile from now on"),
-    KeySpec("sim/unplug", "query", "simulator --serial", "on demand", m.UnplugSerial,
-            "unplug the emulated MCU's serial port for a while, then plug in a new one"),
-    KeySpec("events", "pub", "every service with commands", "after each command it answers", m.CommandEvent,
+    KeySpec("sim/unplug", "query", ("simulator",), _CMD_ASKERS, "on demand", m.UnplugSerial,
+            "unplug the emulated MCU's serial port for a while, then plug in a new one (simulator --serial)"),
+    KeySpec("events", "pub", ("controller", "simulator"), (), "after each command it answers", m.CommandEvent,
             "the command, its request and whether it was accepted (for recordings and dashboards)"),
-    KeySpec("alive/<service>", "liveliness", "every service", "while the process lives", None,
-            "liveliness token; gone within ~1 s of a crash"),
+    KeySpec("alive/<service>", "liveliness", EVERY_SERVICE, ("dashboard", "live-run", "status", "health", "up",
+            "camera-ab"), "while the process lives", None, "liveliness token; gone within ~1 s of a crash"),
 )  # fmt: skip
 
 
@@ -80,6 +130,46 @@ def spec(suffix: str) -> KeySpec:
 def key(robot: str, suffix: str) -> str:
     """The full key of ``suffix`` (which must be in :data:`KEYS`) for ``robot``."""
     return spec(suffix).key(robot)
+
+
+def check_role(service: str, suffix: str, role: str) -> None:
+    """ConfigError unless the key table lets ``service`` ``role`` ("write"/"read") ``suffix``."""
+    if service not in SERVICES:
+        raise ConfigError(f"{service!r} is no service of the key table (wmr/keys.py SERVICES: {', '.join(SERVICES)})")
+    try:
+        k = spec(suffix)
+    except KeyError:
+        raise ConfigError(f"{service}: {suffix!r} is not a key of the table (wmr keys lists them)") from None
+    if not k.allows(service, role):
+        verb = {("pub", "write"): "publish", ("pub", "read"): "subscribe to", ("query", "write"): "answer",
+                ("query", "read"): "send"}.get((k.kind, role), role)  # fmt: skip
+        names = k.writer if role == "write" else k.reader
+        raise ConfigError(
+            f"{service} may not {verb} {suffix}: the key table (wmr/keys.py) gives it to {names}; add "
+            f"{service} to the row if it should"
+        )
+
+
+def roles(service: str) -> dict[str, list[str]]:
+    """What the table gives ``service``: {"publishes", "subscribes", "answers", "sends"} -> suffixes."""
+    out: dict[str, list[str]] = {"publishes": [], "subscribes": [], "answers": [], "sends": []}
+    for k in KEYS:
+        if k.kind == "liveliness":
+            continue
+        if service in k.writers:
+            out["publishes" if k.kind == "pub" else "answers"].append(k.suffix)
+        if service in k.readers:
+            out["subscribes" if k.kind == "pub" else "sends"].append(k.suffix)
+    return out
+
+
+def epilog(service: str) -> str:
+    """The ``keys:`` paragraph of a service's ``--help``, from the table."""
+    lines = ["keys (below wmr/<robot>/, from wmr/keys.py; `wmr keys` lists them all):"]
+    for verb, suffixes in roles(service).items():
+        if suffixes:
+            lines.append(f"  {verb:11s} {', '.join(suffixes)}")
+    return "\n".join(lines) + "\n"
 
 
 def alive_key(robot: str, service: str) -> str:
@@ -110,12 +200,16 @@ def markdown(robot: str = "<robot>") -> str:
         "Payloads are JSON (`application/json`) of the message types in `wmr/messages.py`;",
         "queries take the request type as payload and reply with `CommandReply`.",
         "",
-        "| key | kind | written by | rate | payload | what |",
-        "|---|---|---|---|---|---|",
+        "Written by: who puts a pub key or answers a query; read by: who subscribes to it or sends the query.",
+        "A service may declare only what its rows give it (it fails at start otherwise); the recorder reads",
+        "every pub key and replay writes back those of its recording.",
+        "",
+        "| key | kind | written by | read by | rate | payload | what |",
+        "|---|---|---|---|---|---|---|",
     ]
     for k in KEYS:
         payload = f"`{k.schema.__name__}`" if k.schema else "–"
-        lines.append(f"| `{k.key(robot)}` | {k.kind} | {k.writer} | {k.rate} | {payload} | {k.what} |")
+        lines.append(f"| `{k.key(robot)}` | {k.kind} | {k.writer} | {k.reader} | {k.rate} | {payload} | {k.what} |")
     lines += ["", "## Message fields", ""]
     for msg in m.MESSAGES:
         lines.append(f"### `{msg.__name__}`")

@@ -138,12 +138,27 @@ class Node:
     def key(self, suffix: str) -> str:
         return keys.key(self.robot, suffix)
 
+    def allowed_key(self, suffix: str, role: str) -> str:
+        """The key of ``suffix``, once the key table lets this service ``role`` ("write"/"read") it:
+        a declaration outside the service's rows is a ConfigError, so the service fails at start."""
+        keys.check_role(self.name, suffix, role)
+        return self.key(suffix)
+
+    def raw_publisher(self, suffix: str, **options: Any) -> Any:
+        """A zenoh publisher on ``suffix`` for payloads that are no :class:`Message` (camera frames)."""
+        pub = self.session.declare_publisher(self.allowed_key(suffix, "write"), **options)
+        self._keep.append(pub)
+        return pub
+
+    def raw_subscriber(self, suffix: str, on_sample: Callable[[zenoh.Sample], None]) -> None:
+        """A zenoh subscriber on ``suffix`` whose callback gets the samples on the zenoh thread."""
+        self._keep.append(self.session.declare_subscriber(self.allowed_key(suffix, "read"), on_sample))
+
     def publisher(self, suffix: str) -> Callable[[Message], None]:
         """A function that publishes a message on ``suffix`` as JSON."""
-        pub = self.session.declare_publisher(
-            self.key(suffix), encoding=zenoh.Encoding.APPLICATION_JSON, congestion_control=zenoh.CongestionControl.DROP
+        pub = self.raw_publisher(
+            suffix, encoding=zenoh.Encoding.APPLICATION_JSON, congestion_control=zenoh.CongestionControl.DROP
         )
-        self._keep.append(pub)
 
         key = self.key(suffix)
 
@@ -170,7 +185,7 @@ class Node:
         Invalid payloads (bad JSON, wrong schema, NaN) are counted in ``rejected`` and logged,
         never passed on.
         """
-        key = self.key(suffix)
+        key = self.allowed_key(suffix, "read")
 
         def deliver(payload: bytes) -> None:
             try:
@@ -186,14 +201,14 @@ class Node:
         def on_sample(sample: zenoh.Sample) -> None:  # zenoh thread: hand over and return
             self.hand_over(deliver, sample.payload.to_bytes())
 
-        self._keep.append(self.session.declare_subscriber(key, on_sample))
+        self.raw_subscriber(suffix, on_sample)
 
     def queryable(
         self, suffix: str, kind: type[T], handler: Callable[[T], CommandReply | Awaitable[CommandReply]]
     ) -> None:
         """Answer queries on ``suffix``: the payload is parsed as ``kind`` and ``handler``'s
         CommandReply is sent back; a bad payload gets ok=false with the parser's reason."""
-        key = self.key(suffix)
+        key = self.allowed_key(suffix, "write")
 
         async def answer(query: zenoh.Query, payload: bytes) -> None:
             parsed: dict[str, Any] = {}

@@ -1,4 +1,4 @@
-"""``wmr motor_bridge``: wheel commands from zenoh to the wheel microcontroller over a serial
+"""``wmr motor-bridge``: wheel commands from zenoh to the wheel microcontroller over a serial
 link, and the wheels' state back (protocol: ``docs/serial-protocol.md``).
 
 * ``wheels/cmd`` in: set-points clamped to ``--speed-limit`` and sent at once, then re-sent at
@@ -503,7 +503,7 @@ OPTIONS: dict[str, tuple[Callable[[str], Any], str, str]] = {
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
-        prog="wmr motor_bridge",
+        prog="wmr motor-bridge",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description=(
             "Bridge between zenoh and the wheel microcontroller on a serial port (docs/serial-protocol.md).\n"
@@ -517,9 +517,9 @@ def build_parser() -> argparse.ArgumentParser:
             "  declares    alive/motor_bridge\n"
             "\n"
             "examples:\n"
-            "  wmr motor_bridge --port /dev/ttyACM0 --baud 115200\n"
-            "  wmr motor_bridge --port /dev/ttyACM0 --probe        # check the board and exit\n"
-            "  wmr motor_bridge --port runs/logs/sim.mcu-pty      # the simulator's emulated MCU\n"
+            "  wmr motor-bridge --port /dev/ttyACM0 --baud 115200\n"
+            "  wmr motor-bridge --port /dev/ttyACM0 --probe        # check the board and exit\n"
+            "  wmr motor-bridge --port runs/logs/sim.mcu-pty      # the simulator's emulated MCU\n"
         ),
     )
     add_zenoh_args(ap)
@@ -567,7 +567,7 @@ def probe(cfg: BridgeConfig) -> int:
                 if isinstance(f.msg, p.Pong) and f.msg.token == 1:
                     rtt = time.monotonic() - t0
     except LinkError as exc:
-        print(f"wmr motor_bridge: error: {exc}", file=sys.stderr)
+        print(f"wmr motor-bridge: error: {exc}", file=sys.stderr)
         return 2
     finally:
         link.close()
@@ -581,13 +581,13 @@ def probe(cfg: BridgeConfig) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``wmr motor_bridge``: parse, build the config, run until SIGINT/SIGTERM."""
+    """``wmr motor-bridge``: parse, build the config, run until SIGINT/SIGTERM."""
     a = build_parser().parse_args(argv)
     try:
         cfg = config_from(a, load_config_file(a.config))
         settings = zenoh_settings_from_args(a)
     except ConfigError as exc:
-        print(f"wmr motor_bridge: error: {exc}", file=sys.stderr)
+        print(f"wmr motor-bridge: error: {exc}", file=sys.stderr)
         return 2
     if a.probe:
         return probe(cfg)
@@ -595,4 +595,4 @@ def main(argv: list[str] | None = None) -> int:
     async def body(node: Node) -> None:
         await motor_bridge(node, cfg)
 
-    return run_service("motor_bridge", a.robot, settings, body, a.log_level)
+    return run_service("motor-bridge", a.robot, settings, body, a.log_level)

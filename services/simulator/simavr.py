@@ -1,7 +1,7 @@
 """The real firmware in an AVR simulator: the Uno build of ``firmware/wmr_dob_fw`` in simavr.
 
 ``firmware/sim/wmr_sim.c`` (built by ``make -C firmware sim``) runs the sketch's ``.elf`` on a
-simulated ATmega328P, its UART0 on a pseudo-terminal for the host (``wmr motor_bridge --port``),
+simulated ATmega328P, its UART0 on a pseudo-terminal for the host (``wmr motor-bridge --port``),
 its motor pins and encoder pins wired to a model. Two ways to close the loop:
 
 * :meth:`SimavrMcu.start` with the default ``plant="motor"``: the harness is the plant, each wheel a
