@@ -27,6 +27,7 @@ import zenoh
 
 from services.common import liveliness
 from services.common.node import DEFAULT_ROUTER, ZenohSettings, zenoh_config
+from services.common.settings import add_flag
 from services.common.stack import DEFAULT_SERVICES, SIM_GAINS
 from wmr import keys
 from wmr.errors import ConfigError
@@ -107,7 +108,16 @@ def build_parser() -> argparse.ArgumentParser:
         "see firmware/README.md)",
     )
     p.add_argument("--no-status", action="store_true", help="do not draw the status lines")
-    p.add_argument("--max-backoff", type=float, default=30.0, help="longest wait before a restart, s")
+    add_flag(
+        p,
+        "--max-backoff-s",
+        "--max-backoff",
+        dest="max_backoff",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="longest wait before a restart, s (default 30)",
+    )
     return p
 
 

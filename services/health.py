@@ -24,6 +24,7 @@ import zenoh
 from services.common.client import load_zenoh_file, zenoh_error_text
 from services.common.liveliness import alive_services
 from services.common.node import DEFAULT_ROUTER, ZENOH_CONFIG_ENV, ZenohSettings, zenoh_config
+from services.common.settings import add_flag
 from wmr import keys
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
@@ -57,9 +58,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--robot", default=os.environ.get("WMR_ROBOT", "sim"), help="robot name (env WMR_ROBOT, default sim)"
     )
-    p.add_argument(
+    add_flag(
+        p,
+        "--timeout-s",
         "--timeout",
+        dest="timeout",
         type=float,
+        metavar="S",
         default=2.0,
         help="seconds for the router to answer, and again for the tokens (default 2)",
     )
@@ -73,7 +78,7 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p = build_parser()
     a = p.parse_args(argv)
     if not math.isfinite(a.timeout) or a.timeout <= 0:
-        p.error(f"--timeout must be a positive number of seconds, got {a.timeout:g}")
+        p.error(f"--timeout-s must be a positive number of seconds, got {a.timeout:g}")
     a.services = [keys.service_name(s) for s in a.services]
     if a.router and a.services:
         p.error("--router checks the router only: give it without service names")

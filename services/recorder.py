@@ -16,6 +16,7 @@ import zenoh
 from services.common.client import zenoh_error
 from services.common.node import Node, add_zenoh_args, run_service, zenoh_config, zenoh_settings_from_args
 from services.common.recording import Recorder, format_recovered, recover
+from services.common.settings import add_flag
 from wmr.errors import require_positive
 
 log = logging.getLogger("wmr.recorder")
@@ -47,7 +48,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="do not record: rewrite IN (cut short by a crash or kill -9, or damaged after some point) into a "
         "finished, indexed OUT with every message before the cut, and exit",
     )
-    p.add_argument("--duration", type=float, metavar="S", help="stop after this many seconds (default: until Ctrl-C)")
+    add_flag(
+        p,
+        "--duration-s",
+        "--duration",
+        dest="duration",
+        type=float,
+        metavar="S",
+        help="stop after this many seconds (default: until Ctrl-C)",
+    )
     p.add_argument("--force", action="store_true", help="replace an existing output file (--out or OUT)")
     p.add_argument("--frames", action="store_true", help="also record camera frames (about 30 MB/s raw)")
     add_zenoh_args(p)
@@ -75,7 +84,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     if a.out is None:
         p.error("--out FILE.mcap is required (or --recover IN.mcap OUT.mcap)")
-    duration = None if a.duration is None else require_positive("--duration", a.duration)
+    duration = None if a.duration is None else require_positive("--duration-s", a.duration)
     settings = zenoh_settings_from_args(a)
     zenoh_config(settings)  # a bad zenoh config file is a one-line error before the file is created
     recorder = Recorder(a.out, a.robot, overwrite=a.force, frames=a.frames)

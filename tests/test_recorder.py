@@ -361,11 +361,11 @@ def test_ctrl_c_and_duration_finish_the_file(
     assert summary is not None and summary.statistics is not None
     assert summary.statistics.message_count == 70
 
-    r = wmr("record", "--out", "d.mcap", "--robot", "nobody", "--duration", "0.3", "--connect", zenoh_router)
+    r = wmr("record", "--out", "d.mcap", "--robot", "nobody", "--duration-s", "0.3", "--connect", zenoh_router)
     assert r.returncode == 0, r.stderr
     assert "0 messages" in r.stdout
     assert (tmp_path / "d.mcap").read_bytes().endswith(MCAP_MAGIC)
-    again = wmr("record", "--out", "d.mcap", "--duration", "0.3", "--connect", zenoh_router)
+    again = wmr("record", "--out", "d.mcap", "--duration-s", "0.3", "--connect", zenoh_router)
     assert again.returncode == 2 and "already exists" in again.stderr, again.stderr
     assert len(again.stderr.strip().splitlines()) == 1
 
