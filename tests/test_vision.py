@@ -13,8 +13,8 @@ import cv2
 import numpy as np
 import pytest
 
-from services.vision.calibio import load_camera, save_camera
-from services.vision.frames import FrameError, decode_frame, encode_frame
+from services.vision.calibration_files import load_camera, save_camera
+from services.vision.frame_wire import FrameError, decode_frame, encode_frame
 from wmr.errors import ConfigError
 from wmr.vision.calib import (
     board_points,

@@ -7,7 +7,7 @@
   wmr calibrate floor --image floor.png --calibration cam.yaml --marker-id 7 --marker-size 0.15 --out cam.yaml
   wmr calibrate sim --out cam.yaml        # the simulated camera's calibration
 
-Files are OpenCV YAML (``cv2.FileStorage``); see :mod:`services.vision.calibio`.
+Files are OpenCV YAML (``cv2.FileStorage``); see :mod:`services.vision.calibration_files`.
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from services.vision.calibio import load_camera, save_camera
-from services.vision.sources import IMAGE_EXTS, Frame, open_source
+from services.vision.calibration_files import load_camera, save_camera
+from services.vision.frame_sources import IMAGE_EXTS, Frame, open_source
 from wmr.errors import ConfigError, require_positive
 from wmr.vision.calib import (
     Charuco,

@@ -5,7 +5,7 @@ camera sees at the truth sample where a frame is due (so frame times sit on the 
 10 ms grid, about one frame period apart; nothing waits for a later sample): the floor, the robot's
 top plate with its ArUco marker at ``--marker-height``, optical blur, sensor noise and, with
 ``--exposure``, motion blur. Publishes each frame on ``wmr/<robot>/camera/frame`` (see
-:mod:`services.vision.frames`), stamped at mid-exposure. ``wmr vision`` turns them into poses,
+:mod:`services.vision.frame_wire`), stamped at mid-exposure. ``wmr vision`` turns them into poses,
 so the simulated stack runs the same tracker as the real one.
 
 Rendering runs in a worker thread, one frame at a time, and always at the newest truth
@@ -27,8 +27,8 @@ import cv2
 import zenoh
 
 from services.common.node import Node, add_zenoh_args, run_service, zenoh_settings_from_args
-from services.vision.calibio import SIM_CALIBRATION, load_camera
-from services.vision.frames import ENCODINGS, encode_frame, frame_key
+from services.vision.calibration_files import SIM_CALIBRATION, load_camera
+from services.vision.frame_wire import ENCODINGS, encode_frame, frame_key
 from wmr.errors import ConfigError, require_non_negative, require_positive
 from wmr.messages import SimTruth
 from wmr.vision.render import SceneConfig, SceneRenderer

@@ -37,9 +37,9 @@ import zenoh
 from numpy.typing import NDArray
 
 from services.common.node import Node, add_zenoh_args, run_service, zenoh_settings_from_args
-from services.vision.calibio import SIM_CALIBRATION, load_camera
-from services.vision.frames import FrameError, decode_frame, frame_key
-from services.vision.sources import Frame, kind_of, open_source
+from services.vision.calibration_files import SIM_CALIBRATION, load_camera
+from services.vision.frame_sources import Frame, kind_of, open_source
+from services.vision.frame_wire import FrameError, decode_frame, frame_key
 from wmr import keys
 from wmr.errors import ConfigError
 from wmr.messages import CameraStats, PoseMsg, decode, encode

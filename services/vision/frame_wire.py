@@ -1,8 +1,8 @@
-"""Camera frames on the wire (local to services/vision until wmr.messages/wmr.keys carry them).
+"""The wire format of camera frames, shared by ``wmr camera-sim`` (writer) and ``wmr vision`` (reader).
 
-Key ``wmr/<robot>/camera/frame``; payload = a one-line JSON :class:`FrameHeader`, a newline
-(``\\n``), then the image bytes: ``mono8`` (height x width bytes, row-major), ``bgr8``
-(height x width x 3) or ``jpeg`` (a JPEG file). Encoding ``application/octet-stream``.
+Key ``wmr/<robot>/camera/frame`` (in the key table, :mod:`wmr.keys`); payload = a one-line
+JSON :class:`FrameHeader`, a newline (``\\n``), then the image bytes: ``mono8`` (height x width
+bytes, row-major), ``bgr8`` (height x width x 3) or ``jpeg`` (a JPEG file). Encoding ``application/octet-stream``.
 Any zenoh client in any language can split at the first newline and read both parts.
 """
 
@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 from wmr import keys
 
-FRAME_SUFFIX = "camera/frame"
+FRAME_SUFFIX = "camera/frame"  #: the frames' key below ``wmr/<robot>/``
 ENCODINGS = ("mono8", "bgr8", "jpeg")
 
 
@@ -42,7 +42,8 @@ _dec = msgspec.json.Decoder(FrameHeader)
 
 
 def frame_key(robot: str) -> str:
-    return f"{keys.PREFIX}/{robot}/{FRAME_SUFFIX}"
+    """``wmr/<robot>/camera/frame``."""
+    return keys.key(robot, FRAME_SUFFIX)
 
 
 def encode_frame(
