@@ -621,3 +621,46 @@ def test_every_sheet_says_how_to_print_it() -> None:
     assert "100 %" in png and "300 dpi" in png and "2480 x 3508 px" in png and "A4 portrait" in png
     pdf = print_note("m.pdf", 300, "a3", 420.0, 297.0)
     assert "100 %" in pdf and "vector PDF" in pdf and "A3 landscape" in pdf
+
+
+def test_the_pose_key_is_a_pose_key_of_the_key_table() -> None:
+    from services.vision.service import check_pose_key
+
+    assert check_pose_key("pose") == "pose"
+    for bad in ("vision/pose", "wheels/cmd", "controller/stop"):
+        with pytest.raises(ConfigError, match=f"--pose-key {bad}: not a pose key"):
+            check_pose_key(bad)
+    done = vision("--pose-key", "vision/pose", "--robot", "r")
+    assert done.returncode == 2 and "--pose-key vision/pose: not a pose key" in done.stderr, done.stderr
+
+
+def test_the_ab_relay_joins_three_namespaces_by_keys_of_the_table() -> None:
+    from services.vision import abtest
+    from wmr import keys
+
+    class Session:  # records what the relay declares
+        def __init__(self) -> None:
+            self.subscribed: list[str] = []
+            self.published: list[str] = []
+
+        def declare_publisher(self, key: str, **_: object) -> object:
+            self.published.append(key)
+            return object()
+
+        def declare_subscriber(self, key: str, _handler: object) -> object:
+            self.subscribed.append(key)
+            return object()
+
+    s = Session()
+    abtest.Relay(s)  # type: ignore[arg-type]
+    plant, vis, ctrl = abtest.PLANT, abtest.VISION, abtest.CTRL
+    assert len({plant, vis, ctrl}) == 3
+    assert s.subscribed == [
+        keys.key(plant, "wheels/state"),
+        keys.key(plant, "sim/truth"),
+        keys.key(ctrl, "wheels/cmd"),
+        keys.key(plant, "pose"),
+        keys.key(vis, "pose"),
+    ]
+    assert s.published == [keys.key(ctrl, "wheels/state"), keys.key(ctrl, "sim/truth"), keys.key(plant, "wheels/cmd"),
+                           keys.key(ctrl, "pose")]  # fmt: skip

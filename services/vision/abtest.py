@@ -1,16 +1,17 @@
 """Closed loop through the rendered camera and the tracker, against perfect poses (A/B).
 
-Until the simulator can stop publishing its own poses, the plant and the controller live in
-two robot namespaces joined by a relay in this process::
+The plant, the tracker and the controller live in three robot namespaces, joined by a relay
+in this process, so that one switch decides where the controller's pose comes from::
 
-    simulator (robot PLANT) --sim/truth--> camera-sim (PLANT) --camera/frame--> vision (CTRL, key vision/pose)
+    simulator (PLANT, --pose-hz RATE) --sim/truth--> camera-sim (PLANT) --camera/frame--> vision (VISION)
     relay: PLANT wheels/state, sim/truth -> CTRL;  CTRL wheels/cmd -> PLANT;
-           CTRL pose <- PLANT pose (run "perfect": the simulator's noiseless poses)
-                     <- CTRL vision/pose (run "vision": the tracker's poses)
+           CTRL pose <- PLANT pose  (run "perfect": the simulator's noiseless poses)
+                     <- VISION pose (run "vision": the tracker's poses)
 
 Every process runs during both runs, the relay adds the same hop to both, and both poses
 come at the same rate: the only difference is where the controller's pose comes from. Each
-run is a ``wmr experiment --live`` on robot CTRL (same metrics as every live run).
+run is a ``wmr experiment --live`` on robot CTRL (same metrics as every live run). Every key
+is a row of :mod:`wmr.keys` in one of the three namespaces.
 
 ``python -m services.vision.abtest --duration 40 --settle 20`` prints and writes the figures.
 """
@@ -37,7 +38,7 @@ from services.common.node import ZenohSettings, zenoh_config
 from wmr import keys
 from wmr.messages import PoseMsg, ResetPose, decode, encode
 
-PLANT, CTRL = "abplant", "abctrl"
+PLANT, VISION, CTRL = "abplant", "abvision", "abctrl"  #: the three robot namespaces
 RELAY_SOURCE = "ab-relay"  #: the pose source the relay gives both streams (the controller's --pose-source)
 
 
@@ -57,11 +58,11 @@ class Relay:
         self.counts: dict[str, int] = {}
         self.pose_seq = 0
         self.closed = False
-        self._link(f"wmr/{PLANT}/wheels/state", f"wmr/{CTRL}/wheels/state")
-        self._link(f"wmr/{PLANT}/sim/truth", f"wmr/{CTRL}/sim/truth")
-        self._link(f"wmr/{CTRL}/wheels/cmd", f"wmr/{PLANT}/wheels/cmd")
-        self._link(f"wmr/{PLANT}/pose", f"wmr/{CTRL}/pose", when="perfect")
-        self._link(f"wmr/{CTRL}/vision/pose", f"wmr/{CTRL}/pose", when="vision")
+        self._link(keys.key(PLANT, "wheels/state"), keys.key(CTRL, "wheels/state"))
+        self._link(keys.key(PLANT, "sim/truth"), keys.key(CTRL, "sim/truth"))
+        self._link(keys.key(CTRL, "wheels/cmd"), keys.key(PLANT, "wheels/cmd"))
+        self._link(keys.key(PLANT, "pose"), keys.key(CTRL, "pose"), when="perfect")
+        self._link(keys.key(VISION, "pose"), keys.key(CTRL, "pose"), when="vision")
 
     def _link(self, src: str, dst: str, when: str | None = None) -> None:
         if dst not in self.pubs:
@@ -215,17 +216,15 @@ def run_ab(
                     "services.vision",
                     "vision",
                     "--robot",
-                    CTRL,
+                    VISION,
                     *z,
-                    "--pose-key",
-                    "vision/pose",
                     "--source",
-                    f"zenoh:wmr/{PLANT}/camera/frame",
+                    f"zenoh:{keys.key(PLANT, 'camera/frame')}",
                 ],
                 work / "vision.log",
             )
         )
-        for robot, name in ((PLANT, "simulator"), (CTRL, "controller"), (PLANT, "camera-sim"), (CTRL, "vision")):
+        for robot, name in ((PLANT, "simulator"), (CTRL, "controller"), (PLANT, "camera-sim"), (VISION, "vision")):
             wait_alive(session, robot, name)
         cfg = ExperimentConfig(
             trajectory=trajectory, disturbance=disturbance, duration=duration, settle_s=settle, control_hz=rate

@@ -132,7 +132,11 @@ def build_parser() -> argparse.ArgumentParser:
     add_tracker_args(p)
     p.add_argument("--output", metavar="CSV", help="write one row per frame; offline (no zenoh) unless --publish")
     p.add_argument("--publish", action="store_true", help="with --output: publish poses as well")
-    p.add_argument("--pose-key", default="pose", help="key suffix the poses go to (default pose)")
+    p.add_argument(
+        "--pose-key",
+        default="pose",
+        help="the key (below wmr/<robot>/, a pose key of `wmr keys`) the poses go to (default pose)",
+    )
     p.add_argument("--fps", type=float, default=30.0, help="frame rate of an image folder (default 30)")
     p.add_argument("--latency", type=float, default=0.0, help="capture-to-grab delay of a live source, s (default 0)")
     p.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (default: no limit)")
@@ -236,6 +240,16 @@ def resolve_calibration(a: argparse.Namespace) -> str:
         f"--source {a.source}: --calibration cam.yaml (from `wmr calibrate`) is needed for a real camera or "
         "a recording; --calibration sim only if these are the simulated camera's frames"
     )
+
+
+def check_pose_key(suffix: str) -> str:
+    """``--pose-key``: a key of the table (:mod:`wmr.keys`) that carries poses."""
+    pose_keys = [k.suffix for k in keys.KEYS if k.kind == "pub" and k.schema is PoseMsg]
+    if suffix not in pose_keys:
+        raise ConfigError(
+            f"--pose-key {suffix}: not a pose key of the key table (wmr keys); known: {', '.join(pose_keys)}"
+        )
+    return suffix
 
 
 def run_offline(a: argparse.Namespace, cfg: TrackerConfig) -> int:
@@ -441,7 +455,7 @@ def _pace(frames: Iterator[Frame], live: bool) -> Iterator[Frame]:
 async def serve_vision(node: Node, a: argparse.Namespace, cfg: TrackerConfig) -> None:
     tracking = Tracking(a.calibration, cfg)
     svc = Service(node, a, tracking, CsvOut(a.output) if a.output else None)
-    pose_key = f"{keys.PREFIX}/{node.robot}/{a.pose_key}"
+    pose_key = node.key(a.pose_key)
     pub = node.session.declare_publisher(
         pose_key, encoding=zenoh.Encoding.APPLICATION_JSON, congestion_control=zenoh.CongestionControl.DROP
     )
@@ -486,6 +500,7 @@ def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     try:
         cfg = tracker_config(a)
+        check_pose_key(a.pose_key)
         cv2.setNumThreads(max(a.threads, 0))
         size = None
         if kind_of(a.source) != "zenoh":
