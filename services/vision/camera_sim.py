@@ -1,10 +1,10 @@
 """``wmr camera-sim``: the overhead camera of the simulated stack, as its own process.
 
-Subscribes ``wmr/<robot>/sim/truth`` (100 Hz), and at ``--rate`` renders what the calibrated
+Subscribes ``wmr/<robot>/sim/truth`` (100 Hz), and at ``--rate-hz`` renders what the calibrated
 camera sees at the truth sample where a frame is due (so frame times sit on the truth's
 10 ms grid, about one frame period apart; nothing waits for a later sample): the floor, the robot's
-top plate with its ArUco marker at ``--marker-height``, optical blur, sensor noise and, with
-``--exposure``, motion blur. Publishes each frame on ``wmr/<robot>/camera/frame`` (see
+top plate with its ArUco marker at ``--marker-height-m``, optical blur, sensor noise and, with
+``--exposure-s``, motion blur. Publishes each frame on ``wmr/<robot>/camera/frame`` (see
 :mod:`services.vision.frame_wire`), stamped at mid-exposure. ``wmr vision`` turns them into poses,
 so the simulated stack runs the same tracker as the real one.
 
@@ -27,11 +27,12 @@ import cv2
 import zenoh
 
 from services.common.node import Node, add_zenoh_args, run_service, zenoh_settings_from_args
-from services.vision.calibration_files import SIM_CALIBRATION, load_camera
-from services.vision.frame_wire import ENCODINGS, encode_frame, frame_key
-from wmr.errors import ConfigError, require_non_negative, require_positive
+from services.vision.calibration_files import load_camera
+from services.vision.config import CAMERA_SIM_SETTINGS, CameraSimConfig, camera_sim_config
+from services.vision.frame_wire import encode_frame, frame_key
+from wmr.errors import ConfigError
 from wmr.messages import SimTruth
-from wmr.vision.render import SceneConfig, SceneRenderer
+from wmr.vision.render import SceneRenderer
 from wmr.vision.tracker import TrackerConfig
 
 log = logging.getLogger("wmr.camera_sim")
@@ -44,39 +45,17 @@ def build_parser() -> argparse.ArgumentParser:
         prog="wmr camera-sim",
         description="Render the simulated overhead camera's frames from sim/truth and publish them on camera/frame.",
     )
-    s, t = SceneConfig(), TrackerConfig()
-    p.add_argument(
-        "--calibration",
-        default=SIM_CALIBRATION,
-        help="OpenCV YAML with intrinsics and floor extrinsics (default 'sim': 2.5 m above the origin)",
-    )
-    p.add_argument("--width", type=int, default=1280, help="image width for --calibration sim (default 1280)")
-    p.add_argument("--height", type=int, default=720, help="image height for --calibration sim (default 720)")
-    p.add_argument("--rate", type=float, default=30.0, help="frames per second (default 30)")
-    p.add_argument("--exposure", type=float, default=0.0, help="exposure time for motion blur, s (default 0)")
-    p.add_argument("--blur", type=float, default=s.blur_px, help=f"optical blur sigma, px (default {s.blur_px})")
-    p.add_argument("--noise", type=float, default=s.noise, help=f"sensor noise std, grey levels (default {s.noise})")
-    p.add_argument("--encoding", choices=ENCODINGS, default="mono8", help="frame encoding (default mono8, raw)")
-    p.add_argument("--dictionary", default=t.dictionary, help=f"ArUco dictionary (default {t.dictionary})")
-    p.add_argument("--marker-id", type=int, default=t.marker_id, help=f"marker id (default {t.marker_id})")
-    p.add_argument("--marker-size", type=float, default=t.marker_size, help=f"marker side, m (default {t.marker_size})")
-    p.add_argument(
-        "--marker-height",
-        type=float,
-        default=t.marker_height,
-        help=f"marker height above the floor, m (default {t.marker_height})",
-    )
-    p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
+    CAMERA_SIM_SETTINGS.add_to(p)
     add_zenoh_args(p)
     return p
 
 
 class CameraSim:
-    def __init__(self, node: Node, a: argparse.Namespace, renderer: SceneRenderer) -> None:
+    def __init__(self, node: Node, cfg: CameraSimConfig, renderer: SceneRenderer) -> None:
         self.node = node
-        self.a = a
+        self.cfg = cfg
         self.r = renderer
-        self.period = 1.0 / a.rate
+        self.period = 1.0 / cfg.rate_hz
         self.history: deque[SimTruth] = deque(maxlen=64)
         self.next_capture = 0.0
         self.due: SimTruth | None = None  #: the newest truth sample at which a frame is due
@@ -140,14 +119,15 @@ class CameraSim:
             t0 = time.perf_counter()
             img = await asyncio.to_thread(self.r.render, poses)
             self.seq += 1
-            self.pub.put(encode_frame(img, m.stamp - self.a.exposure / 2, self.seq, self.a.encoding, "sim-camera"))
+            stamp = m.stamp - self.cfg.exposure_s / 2  # mid-exposure
+            self.pub.put(encode_frame(img, stamp, self.seq, self.cfg.encoding, "sim-camera"))
             self.render_s += time.perf_counter() - t0
             self.rendered += 1
             self.log_stats()
 
     def poses_for(self, m: SimTruth) -> list[tuple[float, float, float]]:
         """The poses over the exposure that ends at truth sample ``m`` (the frame's content)."""
-        e = self.a.exposure
+        e = self.cfg.exposure_s
         if e > 0:
             n = max(2, min(8, math.ceil(e / 0.004) + 1))
             return [self.pose_at(m.stamp - e + e * i / (n - 1)) for i in range(n)]
@@ -168,21 +148,10 @@ class CameraSim:
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     try:
-        require_positive("--rate", a.rate)
-        require_non_negative("--exposure", a.exposure)
-        if a.exposure >= 1.0 / a.rate:
-            raise ConfigError(f"--exposure ({a.exposure} s) must be shorter than the frame period ({1 / a.rate:.4f} s)")
-        cam = load_camera(a.calibration, a.width, a.height)
-        scene = SceneConfig(
-            dictionary=a.dictionary,
-            marker_id=a.marker_id,
-            marker_size=a.marker_size,
-            marker_height=a.marker_height,
-            blur_px=a.blur,
-            noise=a.noise,
-        )
-        TrackerConfig(dictionary=a.dictionary, marker_id=a.marker_id)  # validates the dictionary and id
-        renderer = SceneRenderer(cam, scene, seed=a.seed)
+        cfg = camera_sim_config(a)
+        cam = load_camera(cfg.calibration, cfg.width_px, cfg.height_px)
+        TrackerConfig(dictionary=cfg.dictionary, marker_id=cfg.marker_id)  # validates the dictionary and id
+        renderer = SceneRenderer(cam, cfg.scene, seed=cfg.seed)
         settings = zenoh_settings_from_args(a)
     except ConfigError as exc:
         print(f"wmr camera-sim: error: {exc}", file=sys.stderr)
@@ -190,16 +159,16 @@ def main(argv: list[str] | None = None) -> int:
     cv2.setNumThreads(1)
 
     async def body(node: Node) -> None:
-        sim = CameraSim(node, a, renderer)
+        sim = CameraSim(node, cfg, renderer)
         node.subscribe("sim/truth", SimTruth, sim.on_truth)
         log.info(
             "rendering %dx%d at %g Hz (blur %g px, noise %g, exposure %g s) -> %s",
             cam.width,
             cam.height,
-            a.rate,
-            a.blur,
-            a.noise,
-            a.exposure,
+            cfg.rate_hz,
+            cfg.blur_px,
+            cfg.noise,
+            cfg.exposure_s,
             frame_key(node.robot),
         )
         await sim.run()

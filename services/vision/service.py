@@ -2,7 +2,7 @@
 
 Sources: ``zenoh`` (the simulated camera's frames on ``wmr/<robot>/camera/frame``, or
 ``zenoh:KEY`` for another key), a camera device (``0``, ``/dev/video2``), a video file, an
-RTSP/HTTP URL, or a folder of images. With ``--output poses.csv`` it runs offline (no zenoh)
+RTSP/HTTP URL, or a folder of images. With ``--out poses.csv`` it runs offline (no zenoh)
 and writes one row per frame; add ``--publish`` to also publish while writing.
 
 Poses go to ``wmr/<robot>/<pose-key>`` (default ``pose``), stamped with the frame's capture
@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import csv
+import dataclasses
 import logging
 import math
 import sys
@@ -38,6 +39,7 @@ from numpy.typing import NDArray
 
 from services.common.node import Node, add_zenoh_args, run_service, zenoh_settings_from_args
 from services.vision.calibration_files import SIM_CALIBRATION, load_camera
+from services.vision.config import VISION_SETTINGS, VisionConfig, vision_config
 from services.vision.frame_sources import Frame, kind_of, open_source
 from services.vision.frame_wire import FrameError, decode_frame, frame_key
 from wmr import keys
@@ -45,62 +47,12 @@ from wmr.errors import ConfigError
 from wmr.messages import CameraStats, PoseMsg, decode, encode
 from wmr.sensing import CameraSpread, PoseSpread
 from wmr.vision.camera import Camera
-from wmr.vision.tracker import REFINEMENTS, MarkerTracker, Measurement, TrackerConfig
+from wmr.vision.tracker import MarkerTracker, Measurement, TrackerConfig
 
 log = logging.getLogger("wmr.vision")
 STATS_EVERY_S = 10.0  #: how often the log line comes
 CAMERA_STATS_EVERY_S = 2.0  #: how often vision/stats is published
 CSV_COLUMNS = ("t", "x", "y", "theta", "marker_id", "quality")
-
-
-def add_tracker_args(p: argparse.ArgumentParser) -> None:
-    d = TrackerConfig()
-    p.add_argument("--dictionary", default=d.dictionary, help=f"ArUco dictionary (default {d.dictionary})")
-    p.add_argument("--marker-id", type=int, default=d.marker_id, help=f"the robot's marker id (default {d.marker_id})")
-    p.add_argument(
-        "--marker-size",
-        type=float,
-        default=d.marker_size,
-        help=f"side of the black square, m (default {d.marker_size})",
-    )
-    p.add_argument(
-        "--marker-height",
-        type=float,
-        default=d.marker_height,
-        help=f"height of the marker above the floor, m (default {d.marker_height})",
-    )
-    p.add_argument(
-        "--yaw-offset",
-        type=float,
-        default=0.0,
-        help="robot heading minus the marker's 'up' direction, rad (default 0: marker up = forward)",
-    )
-    p.add_argument(
-        "--refinement",
-        choices=sorted(REFINEMENTS),
-        default=d.refinement,
-        help=f"corner refinement (default {d.refinement}: line fit to the marker's border)",
-    )
-    p.add_argument("--no-roi", action="store_true", help="always search the whole frame")
-    p.add_argument(
-        "--max-speed",
-        type=float,
-        default=d.max_speed,
-        help=f"poses implying a faster motion are rejected as jumps, m/s (default {d.max_speed})",
-    )
-
-
-def tracker_config(a: argparse.Namespace) -> TrackerConfig:
-    return TrackerConfig(
-        dictionary=a.dictionary,
-        marker_id=a.marker_id,
-        marker_size=a.marker_size,
-        marker_height=a.marker_height,
-        yaw_offset=a.yaw_offset,
-        refinement=a.refinement,
-        roi=not a.no_roi,
-        max_speed=a.max_speed,
-    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -113,34 +65,13 @@ def build_parser() -> argparse.ArgumentParser:
             "examples:\n"
             "  wmr vision                                   # simulated camera frames -> wmr/sim/pose\n"
             "  wmr vision --source 0 --calibration cam.yaml # USB camera 0 -> wmr/<robot>/pose\n"
-            "  wmr vision --source run.mp4 --calibration cam.yaml --marker-id 3 --output poses.csv\n"
+            "  wmr vision --source run.mp4 --calibration cam.yaml --marker-id 3 --out poses.csv\n"
             "\nkeys (below wmr/<robot>/): subscribes camera/frame (source zenoh), publishes pose (--pose-key)\n"
             "csv columns: t, x, y, theta, marker_id, quality (x, y, theta empty and quality 0 when lost;\n"
             "marker_id -1 when the marker was not seen)\n"
         ),
     )
-    p.add_argument(
-        "--source",
-        default="zenoh",
-        help="zenoh[:KEY] (default), a device number or /dev/videoN, a video file, a URL, or an image folder",
-    )
-    p.add_argument(
-        "--calibration",
-        help="OpenCV YAML from `wmr calibrate`, needed for a camera or a recording; 'sim': the simulated "
-        "camera at the frames' size (the default for --source zenoh)",
-    )
-    add_tracker_args(p)
-    p.add_argument("--output", metavar="CSV", help="write one row per frame; offline (no zenoh) unless --publish")
-    p.add_argument("--publish", action="store_true", help="with --output: publish poses as well")
-    p.add_argument(
-        "--pose-key",
-        default="pose",
-        help="the key (below wmr/<robot>/, a pose key of `wmr keys`) the poses go to (default pose)",
-    )
-    p.add_argument("--fps", type=float, default=30.0, help="frame rate of an image folder (default 30)")
-    p.add_argument("--latency", type=float, default=0.0, help="capture-to-grab delay of a live source, s (default 0)")
-    p.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (default: no limit)")
-    p.add_argument("--threads", type=int, default=1, help="OpenCV worker threads (default 1)")
+    VISION_SETTINGS.add_to(p)
     add_zenoh_args(p)
     return p
 
@@ -157,7 +88,7 @@ class CsvOut:
         try:
             self.f: IO[str] = open(path, "w", newline="")  # noqa: SIM115 - closed in close()
         except OSError as exc:
-            raise ConfigError(f"--output {path}: {exc.strerror}") from None
+            raise ConfigError(f"--out {path}: {exc.strerror}") from None
         self.w = csv.writer(self.f)
         self.w.writerow(CSV_COLUMNS)
 
@@ -229,15 +160,15 @@ def scaled_note(cam: Camera, w: int, h: int) -> str:
     )
 
 
-def resolve_calibration(a: argparse.Namespace) -> str:
+def resolve_calibration(c: VisionConfig) -> str:
     """--calibration, or 'sim' for the simulated camera's zenoh frames; a camera or a recording
     needs its own calibration (the simulated camera's would give wrong poses, silently)."""
-    if a.calibration:
-        return str(a.calibration)
-    if kind_of(a.source) == "zenoh":
+    if c.calibration:
+        return str(c.calibration)
+    if kind_of(c.source) == "zenoh":
         return SIM_CALIBRATION
     raise ConfigError(
-        f"--source {a.source}: --calibration cam.yaml (from `wmr calibrate`) is needed for a real camera or "
+        f"--source {c.source}: --calibration cam.yaml (from `wmr calibrate`) is needed for a real camera or "
         "a recording; --calibration sim only if these are the simulated camera's frames"
     )
 
@@ -252,10 +183,10 @@ def check_pose_key(suffix: str) -> str:
     return suffix
 
 
-def run_offline(a: argparse.Namespace, cfg: TrackerConfig) -> int:
-    src = open_source(a.source, a.fps, a.latency)
-    tracking = Tracking(a.calibration, cfg, lambda text: print(f"wmr vision: note: {text}", file=sys.stderr))
-    out = CsvOut(a.output)
+def run_offline(c: VisionConfig, cfg: TrackerConfig) -> int:
+    src = open_source(c.source, c.folder_rate_hz, c.latency_s)
+    tracking = Tracking(c.calibration, cfg, lambda text: print(f"wmr vision: note: {text}", file=sys.stderr))
+    out = CsvOut(c.out)
     n = lost = 0
     reasons: dict[str, int] = {}
     spread = PoseSpread(window_s=math.inf)
@@ -274,7 +205,7 @@ def run_offline(a: argparse.Namespace, cfg: TrackerConfig) -> int:
             if m.lost:
                 lost += 1
                 reasons[m.reason] = reasons.get(m.reason, 0) + 1
-            if a.max_frames and n >= a.max_frames:
+            if c.max_frames and n >= c.max_frames:
                 break
     except KeyboardInterrupt:
         print("wmr vision: interrupted; the rows so far are kept", file=sys.stderr)
@@ -285,7 +216,7 @@ def run_offline(a: argparse.Namespace, cfg: TrackerConfig) -> int:
     why = ", ".join(f"{k}: {v}" for k, v in sorted(reasons.items()))
     print(
         f"{n} frames, {n - lost} poses, {lost} lost{f' ({why})' if why else ''}; "
-        f"{n / max(dt, 1e-9):.1f} frames/s; wrote {a.output}"
+        f"{n / max(dt, 1e-9):.1f} frames/s; wrote {c.out}"
     )
     sp = spread.spread(math.inf)
     if sp.static:
@@ -301,7 +232,7 @@ class Service:
     """The live tracker on a zenoh node."""
 
     node: Node
-    a: argparse.Namespace
+    config: VisionConfig
     tracking: Tracking
     out: CsvOut | None = None
     seq: int = 0
@@ -403,7 +334,7 @@ class Service:
             if self.out is not None:
                 self.out.write(m)
             n += 1
-            if self.a.max_frames and n >= self.a.max_frames:
+            if self.config.max_frames and n >= self.config.max_frames:
                 return
             now = time.monotonic()
             if now - last_camera >= CAMERA_STATS_EVERY_S:
@@ -452,10 +383,10 @@ def _pace(frames: Iterator[Frame], live: bool) -> Iterator[Frame]:
         yield Frame(f.image, due, f.seq, f.name)
 
 
-async def serve_vision(node: Node, a: argparse.Namespace, cfg: TrackerConfig) -> None:
-    tracking = Tracking(a.calibration, cfg)
-    svc = Service(node, a, tracking, CsvOut(a.output) if a.output else None)
-    pose_key = node.key(a.pose_key)
+async def serve_vision(node: Node, c: VisionConfig, cfg: TrackerConfig) -> None:
+    tracking = Tracking(c.calibration, cfg)
+    svc = Service(node, c, tracking, CsvOut(c.out) if c.out else None)
+    pose_key = node.key(c.pose_key)
     pub = node.session.declare_publisher(
         pose_key, encoding=zenoh.Encoding.APPLICATION_JSON, congestion_control=zenoh.CongestionControl.DROP
     )
@@ -464,8 +395,8 @@ async def serve_vision(node: Node, a: argparse.Namespace, cfg: TrackerConfig) ->
     svc.put_stats = node.publisher("vision/stats")
     stop_reader = threading.Event()
     reader: threading.Thread | None = None
-    if kind_of(a.source) == "zenoh":
-        key = a.source.partition(":")[2] or frame_key(node.robot)
+    if kind_of(c.source) == "zenoh":
+        key = c.source.partition(":")[2] or frame_key(node.robot)
 
         def on_sample(sample: zenoh.Sample) -> None:  # zenoh thread: hand over and return
             node.hand_over(svc.offer, sample.payload.to_bytes())
@@ -473,7 +404,7 @@ async def serve_vision(node: Node, a: argparse.Namespace, cfg: TrackerConfig) ->
         node._keep.append(node.session.declare_subscriber(key, on_sample))
         log.info("tracking %s id %d on frames from %s -> %s", cfg.dictionary, cfg.marker_id, key, pose_key)
     else:
-        src = open_source(a.source, a.fps, a.latency)
+        src = open_source(c.source, c.folder_rate_hz, c.latency_s)
 
         def read() -> None:
             try:
@@ -483,11 +414,11 @@ async def serve_vision(node: Node, a: argparse.Namespace, cfg: TrackerConfig) ->
                     node.hand_over(svc.offer, f)
             finally:
                 src.close()
-                log.info("source %s: no more frames", a.source)
+                log.info("source %s: no more frames", c.source)
 
         reader = threading.Thread(target=read, name="source", daemon=True)
         reader.start()
-        log.info("tracking %s id %d on %s -> %s", cfg.dictionary, cfg.marker_id, a.source, pose_key)
+        log.info("tracking %s id %d on %s -> %s", cfg.dictionary, cfg.marker_id, c.source, pose_key)
     try:
         await svc.run()
     finally:
@@ -499,31 +430,32 @@ async def serve_vision(node: Node, a: argparse.Namespace, cfg: TrackerConfig) ->
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     try:
-        cfg = tracker_config(a)
-        check_pose_key(a.pose_key)
-        cv2.setNumThreads(max(a.threads, 0))
+        c = vision_config(a)
+        cfg = c.tracker
+        check_pose_key(c.pose_key)
+        cv2.setNumThreads(c.threads)
         size = None
-        if kind_of(a.source) != "zenoh":
-            src = open_source(a.source, a.fps, a.latency)  # an unreadable source fails here, clearly
+        if kind_of(c.source) != "zenoh":
+            src = open_source(c.source, c.folder_rate_hz, c.latency_s)  # an unreadable source fails here, clearly
             size = src.first_size()
             src.close()
-        a.calibration = resolve_calibration(a)
-        if a.calibration != SIM_CALIBRATION:
-            cam = load_camera(a.calibration)  # a bad calibration fails here
+        c = dataclasses.replace(c, calibration=resolve_calibration(c))
+        if c.calibration != SIM_CALIBRATION:
+            cam = load_camera(c.calibration)  # a bad calibration fails here
             MarkerTracker(cam if size is None else cam.for_frames(*size), cfg)  # so does one for other frames
-        if a.output and not a.publish:
-            if kind_of(a.source) == "zenoh":
+        if c.out and not c.publish:
+            if kind_of(c.source) == "zenoh":
                 raise ConfigError(
-                    "--output without --publish runs offline: give a file, folder, device or URL "
+                    "--out without --publish runs offline: give a file, folder, device or URL "
                     "as --source (or add --publish to track zenoh frames and write the CSV)"
                 )
-            return run_offline(a, cfg)
+            return run_offline(c, cfg)
         settings = zenoh_settings_from_args(a)
     except ConfigError as exc:
         print(f"wmr vision: error: {exc}", file=sys.stderr)
         return 2
 
     async def body(node: Node) -> None:
-        await serve_vision(node, a, cfg)
+        await serve_vision(node, c, cfg)
 
     return run_service("vision", a.robot, settings, body, a.log_level)
