@@ -13,7 +13,8 @@ come at the same rate: the only difference is where the controller's pose comes 
 run is a ``wmr experiment --live`` on robot CTRL (same metrics as every live run). Every key
 is a row of :mod:`wmr.keys` in one of the three namespaces.
 
-``python -m services.vision.abtest --duration 40 --settle 20`` prints and writes the figures.
+``python -m services.vision.abtest --duration-s 40 --settle-s 20`` prints the figures (``--out FILE``
+writes them too). Importing the module starts nothing: :func:`run_ab` and :func:`main` do.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ import zenoh
 
 from services.common.client import query_sync
 from services.common.node import ZenohSettings, zenoh_config
+from services.common.settings import add_flag
 from wmr import keys
 from wmr.messages import PoseMsg, ResetPose, decode, encode
 
@@ -199,11 +201,11 @@ def run_ab(
                     "--robot",
                     PLANT,
                     *z,
-                    "--rate",
+                    "--rate-hz",
                     str(rate),
-                    "--width",
+                    "--width-px",
                     str(width),
-                    "--height",
+                    "--height-px",
                     str(height),
                 ],
                 work / "camera-sim.log",
@@ -268,23 +270,72 @@ def run_ab(
         router.close()
 
 
+def build_parser(prog: str = "python -m services.vision.abtest") -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+    add_flag(
+        p,
+        "--duration-s",
+        "--duration",
+        dest="duration",
+        metavar="S",
+        type=float,
+        default=40.0,
+        help="length of each run, s (default 40)",
+    )
+    add_flag(
+        p,
+        "--settle-s",
+        "--settle",
+        dest="settle",
+        metavar="S",
+        type=float,
+        default=20.0,
+        help="steady-state metrics from this time on, s (default 20)",
+    )
+    add_flag(
+        p,
+        "--rate-hz",
+        "--rate",
+        dest="rate",
+        metavar="HZ",
+        type=float,
+        default=30.0,
+        help="camera and pose rate, Hz (default 30)",
+    )
+    add_flag(
+        p,
+        "--width-px",
+        "--width",
+        dest="width",
+        metavar="PX",
+        type=int,
+        default=1280,
+        help="rendered frame width, px (default 1280)",
+    )
+    add_flag(
+        p,
+        "--height-px",
+        "--height",
+        dest="height",
+        metavar="PX",
+        type=int,
+        default=720,
+        help="rendered frame height, px (default 720)",
+    )
+    p.add_argument("--disturbance", default="realistic", help="disturbance profile of both runs (default realistic)")
+    p.add_argument("--trajectory", default="circle", help="trajectory of both runs (default circle)")
+    p.add_argument("--workdir", type=Path, help="folder for the processes' logs and the runs (default: a new temp dir)")
+    add_flag(p, "--out", "--json", type=Path, metavar="JSON", help="also write the figures to this JSON file")
+    return p
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m services.vision.abtest", description=__doc__.splitlines()[0])
-    p.add_argument("--duration", type=float, default=40.0)
-    p.add_argument("--settle", type=float, default=20.0)
-    p.add_argument("--rate", type=float, default=30.0)
-    p.add_argument("--width", type=int, default=1280)
-    p.add_argument("--height", type=int, default=720)
-    p.add_argument("--disturbance", default="realistic")
-    p.add_argument("--trajectory", default="circle")
-    p.add_argument("--workdir", type=Path)
-    p.add_argument("--json", type=Path, help="also write the figures here")
-    a = p.parse_args(argv)
+    a = build_parser().parse_args(argv)
     res = run_ab(a.duration, a.settle, a.rate, a.width, a.height, a.disturbance, a.trajectory, a.workdir)
     text = json.dumps(res, indent=2)
     print(text)
-    if a.json:
-        a.json.write_text(text + "\n")
+    if a.out:
+        a.out.write_text(text + "\n")
     return 0
 
 

@@ -363,7 +363,7 @@ class Service:
         if sp.static:
             log.info(
                 "marker static for %.0f s: pose noise %.3f mm / %.5f rad (std); to simulate this camera: "
-                "wmr tune --camera-hz %.0f --pose-latency %.3f --pose-noise-m %.6f --pose-noise-rad %.5f",
+                "wmr tune --camera-hz %.0f --pose-latency-s %.3f --pose-noise-m %.6f --pose-noise-rad %.5f",
                 self.spread.window_s, 1000 * sp.noise_m, sp.noise_rad, sp.rate_hz, sp.latency_s, sp.noise_m,
                 sp.noise_rad,
             )  # fmt: skip
