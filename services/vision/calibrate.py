@@ -1,10 +1,10 @@
 """``wmr calibrate``: camera intrinsics from board views, the floor frame from one view.
 
-  wmr calibrate intrinsics --images DIR --board 9x6 --square 0.025 --out cam.yaml
-  wmr calibrate intrinsics --source 0 --views 20 --board 9x6 --square 0.025 --out cam.yaml
-  wmr calibrate intrinsics --images DIR --charuco --board 7x5 --square 0.04 --marker-length 0.03 --out cam.yaml
-  wmr calibrate floor --image floor.png --calibration cam.yaml --board 9x6 --square 0.05 --out cam.yaml
-  wmr calibrate floor --image floor.png --calibration cam.yaml --marker-id 7 --marker-size 0.15 --out cam.yaml
+  wmr calibrate intrinsics --images DIR --board 9x6 --square-m 0.025 --out cam.yaml
+  wmr calibrate intrinsics --source 0 --views 20 --board 9x6 --square-m 0.025 --out cam.yaml
+  wmr calibrate intrinsics --images DIR --charuco --board 7x5 --square-m 0.04 --marker-length-m 0.03 --out cam.yaml
+  wmr calibrate floor --image floor.png --calibration cam.yaml --board 9x6 --square-m 0.05 --out cam.yaml
+  wmr calibrate floor --image floor.png --calibration cam.yaml --marker-id 7 --marker-size-m 0.15 --out cam.yaml
   wmr calibrate sim --out cam.yaml        # the simulated camera's calibration
 
 Files are OpenCV YAML (``cv2.FileStorage``); see :mod:`services.vision.calibration_files`.
@@ -22,6 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from services.common.settings import add_flag
 from services.vision.calibration_files import load_camera, save_camera
 from services.vision.frame_sources import IMAGE_EXTS, Frame, open_source
 from wmr.errors import ConfigError, require_positive
@@ -58,14 +59,26 @@ def build_parser() -> argparse.ArgumentParser:
     )
     i.add_argument("--views", type=int, default=20, help="views to grab from --source (default 20)")
     i.add_argument("--board", required=True, help="COLSxROWS inner corners (ChArUco: squares), e.g. 9x6")
-    i.add_argument("--square", type=float, required=True, help="square side, m")
+    add_flag(i, "--square-m", "--square", dest="square", type=float, metavar="M", help="square side, m (needed)")
     i.add_argument("--charuco", action="store_true", help="the board is a ChArUco board")
-    i.add_argument("--marker-length", type=float, help="ChArUco marker side, m")
+    add_flag(
+        i,
+        "--marker-length-m",
+        "--marker-length",
+        dest="marker_length",
+        type=float,
+        metavar="M",
+        help="ChArUco marker side, m",
+    )
     i.add_argument("--dictionary", default="DICT_4X4_50", help="ChArUco dictionary (default DICT_4X4_50)")
-    i.add_argument(
+    add_flag(
+        i,
+        "--max-view-error-px",
         "--max-view-error",
+        dest="max_view_error",
         type=float,
         default=0.5,
+        metavar="PX",
         help="views above max(2.5 x median, this) px RMS are rejected (default 0.5)",
     )
     i.add_argument("--k3", action="store_true", help="also fit the radial k3 term (wide-angle lenses, many views)")
@@ -74,15 +87,33 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--image", required=True, help="one view of the board/marker on the floor")
     f.add_argument("--calibration", required=True, help="YAML with the intrinsics")
     f.add_argument("--board", help="COLSxROWS inner corners of the checkerboard, e.g. 9x6")
-    f.add_argument("--square", type=float, help="checkerboard square side, m")
+    add_flag(f, "--square-m", "--square", dest="square", type=float, metavar="M", help="checkerboard square side, m")
     f.add_argument("--marker-id", type=int, help="use this ArUco marker instead of a checkerboard")
-    f.add_argument("--marker-size", type=float, help="its side, m")
+    add_flag(f, "--marker-size-m", "--marker-size", dest="marker_size", type=float, metavar="M", help="its side, m")
     f.add_argument("--dictionary", default="DICT_4X4_50", help="its dictionary (default DICT_4X4_50)")
     f.add_argument("--origin", help="X,Y[,YAW]: where the board's frame sits in the world you want (m, m, rad)")
     f.add_argument("--out", required=True, help="output YAML (may be the --calibration file)")
     s = sub.add_parser("sim", help="write the simulated camera's calibration")
-    s.add_argument("--width", type=int, default=1280)
-    s.add_argument("--height", type=int, default=720)
+    add_flag(
+        s,
+        "--width-px",
+        "--width",
+        dest="width",
+        type=int,
+        default=1280,
+        metavar="PX",
+        help="image width, px (default 1280)",
+    )
+    add_flag(
+        s,
+        "--height-px",
+        "--height",
+        dest="height",
+        type=int,
+        default=720,
+        metavar="PX",
+        help="image height, px (default 720)",
+    )
     s.add_argument("--out", required=True, help="output YAML")
     return p
 
@@ -106,11 +137,13 @@ def _views_from_folder(folder: str) -> list[tuple[str, cv2.typing.MatLike]]:
 
 def cmd_intrinsics(a: argparse.Namespace) -> int:
     cols, rows = parse_board(a.board)
-    require_positive("--square", a.square)
+    if a.square is None:
+        raise ConfigError("intrinsics needs --square-m (the board's square side, m)")
+    require_positive("--square-m", a.square)
     charuco = None
     if a.charuco:
         if a.marker_length is None:
-            raise ConfigError("--charuco needs --marker-length")
+            raise ConfigError("--charuco needs --marker-length-m")
         charuco = Charuco(cols, rows, a.square, a.marker_length, a.dictionary)
 
     def find(img: cv2.typing.MatLike) -> tuple[object, object] | None:
@@ -207,13 +240,14 @@ def cmd_floor(a: argparse.Namespace) -> int:
         cam = scaled
     if a.marker_id is not None:
         if a.marker_size is None:
-            raise ConfigError("--marker-id needs --marker-size")
-        res = floor_from_marker(cam, img, a.dictionary, a.marker_id, require_positive("--marker-size", a.marker_size))
+            raise ConfigError("--marker-id needs --marker-size-m")
+        size = require_positive("--marker-size-m", a.marker_size)
+        res = floor_from_marker(cam, img, a.dictionary, a.marker_id, size)
     else:
         if a.board is None or a.square is None:
-            raise ConfigError("give --board and --square (or --marker-id and --marker-size)")
+            raise ConfigError("give --board and --square-m (or --marker-id and --marker-size-m)")
         cols, rows = parse_board(a.board)
-        res = floor_from_checkerboard(cam, img, cols, rows, require_positive("--square", a.square))
+        res = floor_from_checkerboard(cam, img, cols, rows, require_positive("--square-m", a.square))
     out = res.camera
     if a.origin:
         try:

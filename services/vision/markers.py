@@ -1,8 +1,8 @@
 """``wmr markers``: print-ready sheets at true scale (vector PDF, or PNG at a stated DPI).
 
-  wmr markers marker --ids 0 --size 0.10 --out marker0.pdf
-  wmr markers checkerboard --board 9x6 --square 0.025 --out board.pdf
-  wmr markers charuco --board 7x5 --square 0.035 --marker-length 0.026 --out charuco.png --dpi 300
+  wmr markers marker --ids 0 --size-m 0.10 --out marker0.pdf
+  wmr markers checkerboard --board 9x6 --square-m 0.025 --out board.pdf
+  wmr markers charuco --board 7x5 --square-m 0.035 --marker-length-m 0.026 --out charuco.png --dpi 300
 
 Print at 100 % ("actual size", no fit-to-page) and check the 100 mm scale bar with a ruler.
 Marker and board squares are drawn as vector rectangles in a PDF, so they are exact at any
@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from services.common.settings import add_flag
 from wmr.errors import ConfigError, require_positive
 from wmr.vision.calib import parse_board
 from wmr.vision.tracker import dictionary
@@ -46,14 +47,50 @@ def build_parser() -> argparse.ArgumentParser:
     m = sub.add_parser("marker", parents=[common], help="ArUco markers")
     m.add_argument("--dictionary", default="DICT_4X4_50")
     m.add_argument("--ids", default="0", help="comma-separated ids (default 0)")
-    m.add_argument("--size", type=float, default=0.10, help="side of the black square, m (default 0.10)")
+    add_flag(
+        m,
+        "--size-m",
+        "--size",
+        dest="size",
+        type=float,
+        default=0.10,
+        metavar="M",
+        help="side of the black square, m (default 0.10)",
+    )
     c = sub.add_parser("checkerboard", parents=[common], help="a checkerboard for calibration")
     c.add_argument("--board", default="9x6", help="inner corners COLSxROWS (default 9x6)")
-    c.add_argument("--square", type=float, default=0.025, help="square side, m (default 0.025)")
+    add_flag(
+        c,
+        "--square-m",
+        "--square",
+        dest="square",
+        type=float,
+        default=0.025,
+        metavar="M",
+        help="square side, m (default 0.025)",
+    )
     h = sub.add_parser("charuco", parents=[common], help="a ChArUco board")
     h.add_argument("--board", default="7x5", help="squares COLSxROWS (default 7x5)")
-    h.add_argument("--square", type=float, default=0.035, help="square side, m (default 0.035)")
-    h.add_argument("--marker-length", type=float, default=0.026, help="marker side, m (default 0.026)")
+    add_flag(
+        h,
+        "--square-m",
+        "--square",
+        dest="square",
+        type=float,
+        default=0.035,
+        metavar="M",
+        help="square side, m (default 0.035)",
+    )
+    add_flag(
+        h,
+        "--marker-length-m",
+        "--marker-length",
+        dest="marker_length",
+        type=float,
+        default=0.026,
+        metavar="M",
+        help="marker side, m (default 0.026)",
+    )
     h.add_argument("--dictionary", default="DICT_4X4_50")
     return p
 
@@ -147,7 +184,7 @@ def _bits(dict_name: str, marker_id: int) -> np.ndarray:
 
 
 def cmd_marker(a: argparse.Namespace) -> str:
-    size = require_positive("--size", a.size) * 1000
+    size = require_positive("--size-m", a.size) * 1000
     try:
         ids = [int(v) for v in a.ids.split(",") if v.strip()]
     except ValueError:
@@ -191,7 +228,7 @@ def cmd_marker(a: argparse.Namespace) -> str:
 
 def cmd_checkerboard(a: argparse.Namespace) -> str:
     cols, rows = parse_board(a.board)
-    sq = require_positive("--square", a.square) * 1000
+    sq = require_positive("--square-m", a.square) * 1000
     nx, ny = cols + 1, rows + 1
     fig, ax, pw, ph = _sheet(a.paper, (nx * sq, ny * sq))
     x0 = (pw - nx * sq) / 2
@@ -205,7 +242,7 @@ def cmd_checkerboard(a: argparse.Namespace) -> str:
         pw,
         [
             f"checkerboard {cols}x{rows} inner corners ({nx}x{ny} squares of {sq:g} mm); "
-            f"for `wmr calibrate ... --board {cols}x{rows} --square {a.square:g}`",
+            f"for `wmr calibrate ... --board {cols}x{rows} --square-m {a.square:g}`",
             print_note(a.out, a.dpi, a.paper, pw, ph),
         ],
     )
@@ -216,10 +253,10 @@ def cmd_charuco(a: argparse.Namespace) -> str:
     import cv2
 
     cols, rows = parse_board(a.board)
-    sq = require_positive("--square", a.square) * 1000
-    ml = require_positive("--marker-length", a.marker_length) * 1000
+    sq = require_positive("--square-m", a.square) * 1000
+    ml = require_positive("--marker-length-m", a.marker_length) * 1000
     if ml >= sq:
-        raise ConfigError("--marker-length must be smaller than --square")
+        raise ConfigError("--marker-length-m must be smaller than --square-m")
     board = cv2.aruco.CharucoBoard((cols, rows), sq / 1000, ml / 1000, dictionary(a.dictionary))
     px_per_mm = a.dpi / 25.4
     img = board.generateImage((round(cols * sq * px_per_mm), round(rows * sq * px_per_mm)), marginSize=0)
