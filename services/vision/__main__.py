@@ -8,7 +8,7 @@ from __future__ import annotations
 import importlib
 import sys
 
-from wmr.errors import ConfigError
+from services.common.entry import run_main
 
 COMMANDS = {
     "vision": "services.vision.service",
@@ -21,14 +21,7 @@ COMMANDS = {
 def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     name = args.pop(0) if args and args[0] in COMMANDS else "vision"
-    module = importlib.import_module(COMMANDS[name])
-    try:
-        return int(module.main(args))
-    except ConfigError as exc:
-        print(f"wmr {name}: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        return 130
+    return run_main(name, importlib.import_module(COMMANDS[name]).main, args)
 
 
 if __name__ == "__main__":
