@@ -502,7 +502,8 @@ def test_save_camera_is_atomic_and_refuses_an_unwritable_path(tmp_path: Path) ->
 
 def test_a_non_finite_pose_is_lost_never_published_or_written(monkeypatch: pytest.MonkeyPatch) -> None:
     import wmr.vision.tracker as tracker_mod
-    from services.vision.service import Service, _csv_row
+    from services.vision.service import Service
+    from services.vision.tracking import _csv_row
     from wmr.messages import PoseMsg, decode
 
     cam = default_camera(640, 480)
