@@ -11,6 +11,8 @@ so the simulated stack runs the same tracker as the real one.
 Rendering runs in a worker thread, one frame at a time, and always at the newest truth
 sample: frames that fall due while it is busy are dropped and counted, never queued, so on a
 loaded machine the frame rate drops but the latency stays bounded (as a real camera's does).
+
+Its settings (file, environment, flags) are :class:`~services.vision.config.CameraSimConfig`'s.
 """
 
 from __future__ import annotations

@@ -14,6 +14,9 @@ Every 2 s it publishes ``vision/stats``: the pose rate, the capture-to-publish l
 while the marker stands still, the spread of its poses (the camera's noise). Its log prints
 them every 10 s as the ``wmr tune`` flags that simulate this camera. Offline, the summary
 gives the spread of a recording of a static marker.
+
+Its settings (file, environment, flags) are :class:`~services.vision.config.VisionConfig`'s;
+the tracker fitted to the frames is :class:`~services.vision.tracking.Tracking`.
 """
 
 from __future__ import annotations
