@@ -1,18 +1,20 @@
 """Closed loop through the rendered camera and the tracker, against perfect poses (A/B).
 
-Until the simulator can stop publishing its own poses, the plant and the controller live in
-two robot namespaces joined by a relay in this process::
+The plant, the tracker and the controller live in three robot namespaces, joined by a relay
+in this process, so that one switch decides where the controller's pose comes from::
 
-    simulator (robot PLANT) --sim/truth--> camera-sim (PLANT) --camera/frame--> vision (CTRL, key vision/pose)
+    simulator (PLANT, --pose-hz RATE) --sim/truth--> camera-sim (PLANT) --camera/frame--> vision (VISION)
     relay: PLANT wheels/state, sim/truth -> CTRL;  CTRL wheels/cmd -> PLANT;
-           CTRL pose <- PLANT pose (run "perfect": the simulator's noiseless poses)
-                     <- CTRL vision/pose (run "vision": the tracker's poses)
+           CTRL pose <- PLANT pose  (run "perfect": the simulator's noiseless poses)
+                     <- VISION pose (run "vision": the tracker's poses)
 
 Every process runs during both runs, the relay adds the same hop to both, and both poses
 come at the same rate: the only difference is where the controller's pose comes from. Each
-run is a ``wmr experiment --live`` on robot CTRL (same metrics as every live run).
+run is a ``wmr experiment --live`` on robot CTRL (same metrics as every live run). Every key
+is a row of :mod:`wmr.keys` in one of the three namespaces.
 
-``python -m services.vision.abtest --duration 40 --settle 20`` prints and writes the figures.
+``python -m services.vision.abtest --duration-s 40 --settle-s 20`` prints the figures (``--out FILE``
+writes them too). Importing the module starts nothing: :func:`run_ab` and :func:`main` do.
 """
 
 from __future__ import annotations
@@ -34,10 +36,11 @@ import zenoh
 
 from services.common.client import query_sync
 from services.common.node import ZenohSettings, zenoh_config
+from services.common.settings import add_flag
 from wmr import keys
 from wmr.messages import PoseMsg, ResetPose, decode, encode
 
-PLANT, CTRL = "abplant", "abctrl"
+PLANT, VISION, CTRL = "abplant", "abvision", "abctrl"  #: the three robot namespaces
 RELAY_SOURCE = "ab-relay"  #: the pose source the relay gives both streams (the controller's --pose-source)
 
 
@@ -57,11 +60,11 @@ class Relay:
         self.counts: dict[str, int] = {}
         self.pose_seq = 0
         self.closed = False
-        self._link(f"wmr/{PLANT}/wheels/state", f"wmr/{CTRL}/wheels/state")
-        self._link(f"wmr/{PLANT}/sim/truth", f"wmr/{CTRL}/sim/truth")
-        self._link(f"wmr/{CTRL}/wheels/cmd", f"wmr/{PLANT}/wheels/cmd")
-        self._link(f"wmr/{PLANT}/pose", f"wmr/{CTRL}/pose", when="perfect")
-        self._link(f"wmr/{CTRL}/vision/pose", f"wmr/{CTRL}/pose", when="vision")
+        self._link(keys.key(PLANT, "wheels/state"), keys.key(CTRL, "wheels/state"))
+        self._link(keys.key(PLANT, "sim/truth"), keys.key(CTRL, "sim/truth"))
+        self._link(keys.key(CTRL, "wheels/cmd"), keys.key(PLANT, "wheels/cmd"))
+        self._link(keys.key(PLANT, "pose"), keys.key(CTRL, "pose"), when="perfect")
+        self._link(keys.key(VISION, "pose"), keys.key(CTRL, "pose"), when="vision")
 
     def _link(self, src: str, dst: str, when: str | None = None) -> None:
         if dst not in self.pubs:
@@ -198,11 +201,11 @@ def run_ab(
                     "--robot",
                     PLANT,
                     *z,
-                    "--rate",
+                    "--rate-hz",
                     str(rate),
-                    "--width",
+                    "--width-px",
                     str(width),
-                    "--height",
+                    "--height-px",
                     str(height),
                 ],
                 work / "camera-sim.log",
@@ -215,17 +218,15 @@ def run_ab(
                     "services.vision",
                     "vision",
                     "--robot",
-                    CTRL,
+                    VISION,
                     *z,
-                    "--pose-key",
-                    "vision/pose",
                     "--source",
-                    f"zenoh:wmr/{PLANT}/camera/frame",
+                    f"zenoh:{keys.key(PLANT, 'camera/frame')}",
                 ],
                 work / "vision.log",
             )
         )
-        for robot, name in ((PLANT, "simulator"), (CTRL, "controller"), (PLANT, "camera-sim"), (CTRL, "vision")):
+        for robot, name in ((PLANT, "simulator"), (CTRL, "controller"), (PLANT, "camera-sim"), (VISION, "vision")):
             wait_alive(session, robot, name)
         cfg = ExperimentConfig(
             trajectory=trajectory, disturbance=disturbance, duration=duration, settle_s=settle, control_hz=rate
@@ -269,23 +270,72 @@ def run_ab(
         router.close()
 
 
+def build_parser(prog: str = "python -m services.vision.abtest") -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+    add_flag(
+        p,
+        "--duration-s",
+        "--duration",
+        dest="duration",
+        metavar="S",
+        type=float,
+        default=40.0,
+        help="length of each run, s (default 40)",
+    )
+    add_flag(
+        p,
+        "--settle-s",
+        "--settle",
+        dest="settle",
+        metavar="S",
+        type=float,
+        default=20.0,
+        help="steady-state metrics from this time on, s (default 20)",
+    )
+    add_flag(
+        p,
+        "--rate-hz",
+        "--rate",
+        dest="rate",
+        metavar="HZ",
+        type=float,
+        default=30.0,
+        help="camera and pose rate, Hz (default 30)",
+    )
+    add_flag(
+        p,
+        "--width-px",
+        "--width",
+        dest="width",
+        metavar="PX",
+        type=int,
+        default=1280,
+        help="rendered frame width, px (default 1280)",
+    )
+    add_flag(
+        p,
+        "--height-px",
+        "--height",
+        dest="height",
+        metavar="PX",
+        type=int,
+        default=720,
+        help="rendered frame height, px (default 720)",
+    )
+    p.add_argument("--disturbance", default="realistic", help="disturbance profile of both runs (default realistic)")
+    p.add_argument("--trajectory", default="circle", help="trajectory of both runs (default circle)")
+    p.add_argument("--workdir", type=Path, help="folder for the processes' logs and the runs (default: a new temp dir)")
+    add_flag(p, "--out", "--json", type=Path, metavar="JSON", help="also write the figures to this JSON file")
+    return p
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m services.vision.abtest", description=__doc__.splitlines()[0])
-    p.add_argument("--duration", type=float, default=40.0)
-    p.add_argument("--settle", type=float, default=20.0)
-    p.add_argument("--rate", type=float, default=30.0)
-    p.add_argument("--width", type=int, default=1280)
-    p.add_argument("--height", type=int, default=720)
-    p.add_argument("--disturbance", default="realistic")
-    p.add_argument("--trajectory", default="circle")
-    p.add_argument("--workdir", type=Path)
-    p.add_argument("--json", type=Path, help="also write the figures here")
-    a = p.parse_args(argv)
+    a = build_parser().parse_args(argv)
     res = run_ab(a.duration, a.settle, a.rate, a.width, a.height, a.disturbance, a.trajectory, a.workdir)
     text = json.dumps(res, indent=2)
     print(text)
-    if a.json:
-        a.json.write_text(text + "\n")
+    if a.out:
+        a.out.write_text(text + "\n")
     return 0
 
 
