@@ -7,7 +7,7 @@
   whole frame, next to bare ``ArucoDetector.detectMarkers`` on the same frames in the same run.
 
 ``python bench/bench_vision.py [--frames N] [--closed-loop]`` writes bench/results/vision.json;
-``--closed-loop`` adds the A/B through zenoh (services.vision.abtest, about 2 minutes).
+``--closed-loop`` adds the A/B through zenoh (wmr camera-ab, cli/camera_ab.py, about 2 minutes).
 """
 
 from __future__ import annotations
@@ -124,7 +124,7 @@ def main() -> int:
             f"fps ({r['full_frame_pipeline_over_bare']:.2f} x bare)"
         )
     if a.closed_loop:
-        from services.vision.abtest import run_ab
+        from cli.camera_ab import run_ab
 
         ab = run_ab(duration=40.0, settle=20.0)
         res["closed_loop"] = ab

@@ -426,6 +426,7 @@ DELEGATED: dict[str, tuple[str, str]] = {
     "dashboard": ("dashboard.app", "serve the web dashboard (viser) of a robot"),
     "vision": ("services.vision.service", "run the overhead-camera ArUco tracker (or track a recording offline)"),
     "camera-sim": ("services.vision.camera_sim", "render the simulated overhead camera's frames from sim/truth"),
+    "camera-ab": ("cli.camera_ab", "closed-loop A/B: the simulated camera and tracker against perfect poses"),
     "calibrate": ("services.vision.calibrate", "calibrate the camera: intrinsics, floor frame"),
     "markers": ("services.vision.markers", "write print-ready marker and checkerboard sheets"),
     "up": ("cli.up", "start a zenoh router and the whole simulated stack"),

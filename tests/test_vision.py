@@ -636,7 +636,7 @@ def test_the_pose_key_is_a_pose_key_of_the_key_table() -> None:
 
 
 def test_the_ab_relay_joins_three_namespaces_by_keys_of_the_table() -> None:
-    from services.vision import abtest
+    from cli import camera_ab as abtest
     from wmr import keys
 
     class Session:  # records what the relay declares

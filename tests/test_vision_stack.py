@@ -14,7 +14,7 @@ from typing import Any
 
 import pytest
 
-from services.vision.abtest import run_ab
+from cli.camera_ab import run_ab
 
 pytestmark = pytest.mark.realtime  # wall-clock sensitive: `make test` runs these alone
 
@@ -119,7 +119,7 @@ def test_vision_measures_its_camera_on_a_static_marker(zenoh_router: str, zenoh_
 
     from conftest import Tap, stop_process
 
-    from services.vision.abtest import spawn
+    from cli.camera_ab import spawn
     from wmr import keys
     from wmr.messages import CameraStats, SimTruth, encode
 

@@ -150,9 +150,14 @@ class Node:
         self._keep.append(pub)
         return pub
 
-    def raw_subscriber(self, suffix: str, on_sample: Callable[[zenoh.Sample], None]) -> None:
-        """A zenoh subscriber on ``suffix`` whose callback gets the samples on the zenoh thread."""
-        self._keep.append(self.session.declare_subscriber(self.allowed_key(suffix, "read"), on_sample))
+    def raw_subscriber(self, suffix: str, on_sample: Callable[[zenoh.Sample], None], key: str | None = None) -> str:
+        """A zenoh subscriber on ``suffix`` whose callback gets the samples on the zenoh thread.
+
+        ``key``: the same row's key elsewhere (another robot's camera frames, say) instead of this
+        robot's. Returns the key subscribed to."""
+        own = self.allowed_key(suffix, "read")
+        self._keep.append(self.session.declare_subscriber(key or own, on_sample))
+        return key or own
 
     def publisher(self, suffix: str) -> Callable[[Message], None]:
         """A function that publishes a message on ``suffix`` as JSON."""

@@ -32,6 +32,7 @@ from services.common.node import Node, add_zenoh_args, run_service, zenoh_settin
 from services.vision.calibration_files import load_camera
 from services.vision.config import CAMERA_SIM_SETTINGS, CameraSimConfig, camera_sim_config
 from services.vision.frame_wire import encode_frame, frame_key
+from wmr import keys
 from wmr.errors import ConfigError
 from wmr.messages import SimTruth
 from wmr.vision.render import SceneRenderer
@@ -46,6 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="wmr camera-sim",
         description="Render the simulated overhead camera's frames from sim/truth and publish them on camera/frame.",
+        epilog=keys.epilog("camera-sim"),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     CAMERA_SIM_SETTINGS.add_to(p)
     add_zenoh_args(p)
@@ -67,12 +70,11 @@ class CameraSim:
         self.rendered = 0
         self.render_s = 0.0
         self.stats_at = time.monotonic()
-        self.pub = node.session.declare_publisher(
-            frame_key(node.robot),
+        self.pub = node.raw_publisher(
+            "camera/frame",
             encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM,
             congestion_control=zenoh.CongestionControl.DROP,
         )
-        node._keep.append(self.pub)
 
     def pose_at(self, t: float) -> tuple[float, float, float]:
         """The truth interpolated to time ``t`` (held at the ends)."""

@@ -40,7 +40,7 @@ from services.common.node import Node, add_zenoh_args, run_service, zenoh_settin
 from services.vision.calibration_files import SIM_CALIBRATION, load_camera
 from services.vision.config import VISION_SETTINGS, VisionConfig, vision_config
 from services.vision.frame_sources import Frame, kind_of, open_source
-from services.vision.frame_wire import FrameError, decode_frame, frame_key
+from services.vision.frame_wire import FrameError, decode_frame
 from services.vision.tracking import CsvOut, Tracking
 from wmr import keys
 from wmr.errors import ConfigError
@@ -64,7 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
             "  wmr vision                                   # simulated camera frames -> wmr/sim/pose\n"
             "  wmr vision --source 0 --calibration cam.yaml # USB camera 0 -> wmr/<robot>/pose\n"
             "  wmr vision --source run.mp4 --calibration cam.yaml --marker-id 3 --out poses.csv\n"
-            "\nkeys (below wmr/<robot>/): subscribes camera/frame (source zenoh), publishes pose (--pose-key)\n"
+            "\n" + keys.epilog("vision") + "  (camera/frame with --source zenoh; pose on --pose-key)\n"
             "csv columns: t, x, y, theta, marker_id, quality (x, y, theta empty and quality 0 when lost;\n"
             "marker_id -1 when the marker was not seen)\n"
         ),
@@ -301,21 +301,19 @@ async def serve_vision(node: Node, c: VisionConfig, cfg: TrackerConfig) -> None:
     tracking = Tracking(c.calibration, cfg)
     svc = Service(node, c, tracking, CsvOut(c.out) if c.out else None)
     pose_key = node.key(c.pose_key)
-    pub = node.session.declare_publisher(
-        pose_key, encoding=zenoh.Encoding.APPLICATION_JSON, congestion_control=zenoh.CongestionControl.DROP
+    pub = node.raw_publisher(
+        c.pose_key, encoding=zenoh.Encoding.APPLICATION_JSON, congestion_control=zenoh.CongestionControl.DROP
     )
-    node._keep.append(pub)
     svc.put = pub.put
     svc.put_stats = node.publisher("vision/stats")
     stop_reader = threading.Event()
     reader: threading.Thread | None = None
     if kind_of(c.source) == "zenoh":
-        key = c.source.partition(":")[2] or frame_key(node.robot)
 
         def on_sample(sample: zenoh.Sample) -> None:  # zenoh thread: hand over and return
             node.hand_over(svc.offer, sample.payload.to_bytes())
 
-        node._keep.append(node.session.declare_subscriber(key, on_sample))
+        key = node.raw_subscriber("camera/frame", on_sample, key=c.source.partition(":")[2] or None)
         log.info("tracking %s id %d on frames from %s -> %s", cfg.dictionary, cfg.marker_id, key, pose_key)
     else:
         src = open_source(c.source, c.folder_rate_hz, c.latency_s)

@@ -13,7 +13,7 @@ come at the same rate: the only difference is where the controller's pose comes 
 run is a ``wmr experiment --live`` on robot CTRL (same metrics as every live run). Every key
 is a row of :mod:`wmr.keys` in one of the three namespaces.
 
-``python -m services.vision.abtest --duration-s 40 --settle-s 20`` prints the figures (``--out FILE``
+``wmr camera-ab --duration-s 40 --settle-s 20`` prints the figures (``--out FILE``
 writes them too). Importing the module starts nothing: :func:`run_ab` and :func:`main` do.
 """
 
@@ -35,6 +35,7 @@ import msgspec
 import zenoh
 
 from services.common.client import query_sync
+from services.common.liveliness import wait_alive
 from services.common.node import ZenohSettings, zenoh_config
 from services.common.settings import add_flag
 from wmr import keys
@@ -112,20 +113,6 @@ def spawn(args: list[str], log: Path) -> subprocess.Popen[bytes]:
             stdin=subprocess.DEVNULL,
             env={**os.environ, "PYTHONUNBUFFERED": "1"},
         )
-
-
-def alive(session: zenoh.Session, robot: str, service: str) -> bool:
-    replies = session.liveliness().get(keys.alive_key(robot, service), timeout=0.5)
-    return any(r.ok is not None for r in replies)
-
-
-def wait_alive(session: zenoh.Session, robot: str, service: str, timeout: float = 30.0) -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if alive(session, robot, service):
-            return
-        time.sleep(0.1)
-    raise RuntimeError(f"{service} ({robot}) did not come alive within {timeout} s")
 
 
 def run_ab(
@@ -270,7 +257,7 @@ def run_ab(
         router.close()
 
 
-def build_parser(prog: str = "python -m services.vision.abtest") -> argparse.ArgumentParser:
+def build_parser(prog: str = "wmr camera-ab") -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
     add_flag(
         p,
