@@ -24,7 +24,7 @@ log = logging.getLogger("wmr.recorder")
 EPILOG = """\
 examples:
   wmr record --out runs/lab1.mcap                      # robot "sim" (or $WMR_ROBOT) until Ctrl-C
-  wmr record --out r.mcap --robot bot1 --duration 60 --connect tcp/192.168.1.10:7447
+  wmr record --out r.mcap --robot bot1 --duration-s 60 --connect tcp/192.168.1.10:7447
   wmr record --recover killed.mcap fixed.mcap          # a cut recording -> finished, indexed
 
 Open the file in Foxglove/Lichtblick or PlotJuggler, or read it with the mcap library.
