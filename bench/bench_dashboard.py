@@ -166,9 +166,9 @@ def main() -> int:
     common = ["--robot", ROBOT, "--connect", ep]
     port = free_port()
     cmds = {
-        "simulator": ["wmr", "simulator", *common, "--disturbance", "realistic"],
+        "simulator": ["cli", "simulator", *common, "--disturbance", "realistic"],
         "controller": [
-            "wmr",
+            "cli",
             "controller",
             *common,
             "--state-file",

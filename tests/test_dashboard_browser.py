@@ -61,10 +61,10 @@ def running_stack(
     common = ["--robot", ROBOT, "--connect", router]
     port = free_port()
     procs = {
-        "simulator": spawn(["wmr", "simulator", *common, "--disturbance", "realistic"], tmp_path / "sim.log", env),
+        "simulator": spawn(["cli", "simulator", *common, "--disturbance", "realistic"], tmp_path / "sim.log", env),
         "controller": spawn(
             [
-                "wmr",
+                "cli",
                 "controller",
                 *common,
                 "--state-file",
