@@ -38,6 +38,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from wmr.errors import ConfigError, require_non_negative, require_positive
+from wmr.params import DEFAULT_ROBOT
 from wmr.types import Pose
 
 #: chi-square quantiles for 3 degrees of freedom: P(X <= q) = p
@@ -60,8 +61,8 @@ class EstimatorParams:
     lost_after_s: float = 1.0  #: no accepted pose for this long: the marker is lost (= the live deadman)
     reinit_after_s: float = 0.3  #: poses rejected in a row for this long: re-initialise
     smooth_s: float = 0.03  #: time constant over which a correction reaches the output, s (0: at once)
-    r: float = 0.06  #: wheel radius the filter assumes, m
-    b: float = 0.155  #: half track the filter assumes, m
+    r: float = DEFAULT_ROBOT.r  #: wheel radius the filter assumes, m
+    b: float = DEFAULT_ROBOT.b  #: half track the filter assumes, m
 
     def __post_init__(self) -> None:
         for name in ("pose_sigma_m", "pose_sigma_rad", "wheel_sigma", "history_s", "lost_after_s", "r", "b"):
@@ -73,7 +74,7 @@ class EstimatorParams:
 
 
 def make_estimator_params(
-    overrides: dict[str, Any] | None = None, r: float = 0.06, b: float = 0.155
+    overrides: dict[str, Any] | None = None, r: float = DEFAULT_ROBOT.r, b: float = DEFAULT_ROBOT.b
 ) -> EstimatorParams:
     """EstimatorParams with the robot's r and b and ``overrides``; ConfigError naming a bad key or value."""
     names = {f for f in EstimatorParams.__dataclass_fields__}
@@ -516,7 +517,9 @@ class NoEstimator:
 ESTIMATORS = ("ekf", "none")
 
 
-def make_estimator(name: str, overrides: dict[str, Any] | None = None, r: float = 0.06, b: float = 0.155) -> Any:
+def make_estimator(
+    name: str, overrides: dict[str, Any] | None = None, r: float = DEFAULT_ROBOT.r, b: float = DEFAULT_ROBOT.b
+) -> Any:
     """An estimator by name ("ekf" or "none"); ConfigError on an unknown name or parameter."""
     if name == "ekf":
         return SlipEkf(make_estimator_params(overrides, r, b))

@@ -129,6 +129,11 @@ class InnerLoopParams:
             require_non_negative("inner_loop ki", self.ki)
 
 
+#: The paper's platform. Every default wheel radius, half track and wheel-speed limit elsewhere
+#: (controller gains, estimator, tuning, serial protocol) is read from it, never written out again.
+DEFAULT_ROBOT = RobotParams()
+
+
 def wheel_inertia(robot: RobotParams) -> float:
     """Diagonal of the wheel-space inertia matrix I (what one motor sees), kg m^2."""
     return robot.r**2 * (robot.m * robot.b**2 + robot.I_t) / (4.0 * robot.b**2) + robot.I_w

@@ -19,6 +19,8 @@ import struct
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar
 
+from wmr.params import DEFAULT_ROBOT
+
 VERSION = 1  #: protocol version, exchanged in HELLO / HELLO_REPLY
 MAX_DECODED = 64  #: longest frame before COBS (type + seq + payload + crc)
 MAX_ENCODED = MAX_DECODED + 2  #: longest COBS-encoded frame without the delimiter
@@ -162,7 +164,7 @@ class SetGains(Msg):
     ki: float = 0.0  #: V / rad
     kd: float = 0.0  #: V s / rad (must be 0)
     u_max: float = 12.0  #: output clamp, V
-    speed_limit: float = 10.0  #: largest set-point magnitude, rad/s
+    speed_limit: float = DEFAULT_ROBOT.wheel_speed_limit  #: largest set-point magnitude, rad/s
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,7 @@ from typing import Any
 
 from wmr.errors import ConfigError
 from wmr.metrics import compute_metrics
+from wmr.params import DEFAULT_ROBOT
 from wmr.sim import ExperimentConfig, simulate
 
 #: The runs a setting is judged on: (label, trajectory, trajectory parameters, judged on steps).
@@ -307,7 +308,7 @@ class Tuning:
         return {**self.controller_params, **params} if controller == self.controller else dict(params)
 
 
-def load_tuning(path: Path | None, r: float = 0.06, b: float = 0.155) -> Tuning:
+def load_tuning(path: Path | None, r: float = DEFAULT_ROBOT.r, b: float = DEFAULT_ROBOT.b) -> Tuning:
     """The live settings of a ``wmr tune`` file (None: no tuning); ConfigError naming what is wrong."""
     if path is None:
         return Tuning()

@@ -9,7 +9,7 @@ from typing import Any
 
 from wmr.controllers.base import ControlLaw, Controller, ControllerStatus, clamp_wheels
 from wmr.controllers.dob import DobLaw, DobParams, SwitchingLaw
-from wmr.controllers.peers import KanayamaLaw, KanayamaParams, PurePursuitLaw, PurePursuitParams
+from wmr.controllers.kinematic import KanayamaLaw, KanayamaParams, PurePursuitLaw, PurePursuitParams
 from wmr.errors import ConfigError
 from wmr.params import RobotParams
 

@@ -51,6 +51,7 @@ from typing import Any, NamedTuple
 from wmr.controllers.base import ControllerStatus, clamp_wheels, inputs_finite
 from wmr.errors import ConfigError, require_positive
 from wmr.model import h_matrix, tracking_error
+from wmr.params import DEFAULT_ROBOT
 from wmr.types import Pose, RefSample, WheelCommand
 
 DELTA_MODES = ("hysteresis", "sign", "reference")
@@ -69,9 +70,9 @@ class DobParams:
     delta: float = 0.01  #: half-width of the band around e1 = 0 where e1 is replaced, m
     delta_mode: str = "reference"
     observer: str = "exact"
-    r: float = 0.06  #: wheel radius the law assumes, m
-    b: float = 0.155  #: half track the law assumes, m
-    wheel_speed_limit: float = 10.0  #: rad/s
+    r: float = DEFAULT_ROBOT.r  #: wheel radius the law assumes, m
+    b: float = DEFAULT_ROBOT.b  #: half track the law assumes, m
+    wheel_speed_limit: float = DEFAULT_ROBOT.wheel_speed_limit  #: rad/s
 
     def __post_init__(self) -> None:
         for name in ("lambda1", "lambda2", "L1", "L2", "delta", "r", "b", "wheel_speed_limit"):

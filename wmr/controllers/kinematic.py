@@ -1,6 +1,7 @@
-"""Classic tracking controllers a user would otherwise pick, for comparison with the DOB law.
+"""Kinematic tracking laws a user would otherwise pick, for comparison with the DOB law.
 
-Both track the axle midpoint M onto the desired point D, like the DOB law, so errors compare.
+Kanayama's law and pure pursuit act on the unicycle kinematics with no disturbance model. Both
+track the axle midpoint M onto the desired point D, like the DOB law, so errors compare.
 The reference heading, speed and yaw rate come from D's velocity and acceleration.
 """
 
@@ -19,6 +20,7 @@ from wmr.controllers.base import (
 )
 from wmr.errors import require_positive
 from wmr.model import tracking_error
+from wmr.params import DEFAULT_ROBOT
 from wmr.types import Pose, RefSample, WheelCommand
 
 
@@ -37,9 +39,9 @@ class KanayamaParams:
     kx: float = 2.0  #: 1/s
     ky: float = 40.0  #: 1/m^2
     kth: float = 8.0  #: 1/m
-    r: float = 0.06
-    b: float = 0.155
-    wheel_speed_limit: float = 10.0
+    r: float = DEFAULT_ROBOT.r  #: wheel radius the law assumes, m
+    b: float = DEFAULT_ROBOT.b  #: half track the law assumes, m
+    wheel_speed_limit: float = DEFAULT_ROBOT.wheel_speed_limit  #: rad/s
 
     def __post_init__(self) -> None:
         for name, value in asdict(self).items():
@@ -88,9 +90,9 @@ class PurePursuitParams:
     lookahead_s: float = 1.5
     min_lookahead_m: float = 0.1
     k_speed: float = 1.0  #: 1/s
-    r: float = 0.06
-    b: float = 0.155
-    wheel_speed_limit: float = 10.0
+    r: float = DEFAULT_ROBOT.r  #: wheel radius the law assumes, m
+    b: float = DEFAULT_ROBOT.b  #: half track the law assumes, m
+    wheel_speed_limit: float = DEFAULT_ROBOT.wheel_speed_limit  #: rad/s
 
     def __post_init__(self) -> None:
         for name, value in asdict(self).items():
