@@ -12,9 +12,10 @@ import pytest
 from conftest import WmrRunner, assert_config_error
 
 from wmr.bound import replay, solve
+from wmr.config import ExperimentConfig
 from wmr.disturbances import NONE, PAPER_LITERAL
 from wmr.params import RobotParams
-from wmr.sim import ExperimentConfig, simulate
+from wmr.sim import simulate
 from wmr.trajectories import make_trajectory
 
 pytest.importorskip("casadi")

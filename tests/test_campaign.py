@@ -23,10 +23,10 @@ from conftest import (
 )
 
 from wmr.campaign import load_campaign, run_campaign
+from wmr.config import resolve
 from wmr.errors import ConfigError
 from wmr.metrics import SUMMARY_FIELDS
 from wmr.params import RobotParams
-from wmr.sim import resolve
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -14,11 +14,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from wmr.config import ExperimentConfig
 from wmr.controllers import CONTROLLERS, make_controller
 from wmr.controllers.dob import DobLaw
 from wmr.errors import ConfigError
 from wmr.metrics import compute_metrics
-from wmr.sim import ExperimentConfig, simulate
+from wmr.sim import simulate
 from wmr.types import Pose, RefSample
 
 R, B = 0.06, 0.155

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from wmr.config import ExperimentConfig
 from wmr.disturbances import (
     BUILTIN_PROFILES,
     DisturbanceProfile,
@@ -22,7 +23,7 @@ from wmr.disturbances import (
 )
 from wmr.errors import ConfigError
 from wmr.model import slip_at
-from wmr.sim import ExperimentConfig, simulate
+from wmr.sim import simulate
 
 TIMES = (0.0, 0.37, 1.0, math.pi / 2, 3.0, 7.77, 12.5, 31.4, 100.0)
 SIGNALS = ("tau_d_right", "tau_d_left", "slip_ratio_right", "slip_ratio_left", "lateral_slip", "lateral_slip_ratio")

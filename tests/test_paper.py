@@ -11,12 +11,13 @@ from conftest import WmrRunner
 from matplotlib.image import imread
 
 from wmr.campaign import load_campaign
+from wmr.config import ExperimentConfig
 from wmr.errors import ConfigError
 from wmr.experiment import run_experiment
 from wmr.metrics import compute_metrics
 from wmr.paper_figures import FIGURES, write_figures
 from wmr.params import RobotParams
-from wmr.sim import ExperimentConfig, simulate
+from wmr.sim import simulate
 
 REPO = Path(__file__).resolve().parents[1]
 

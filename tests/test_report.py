@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 from matplotlib._pylab_helpers import Gcf
 
+from wmr.config import ExperimentConfig
 from wmr.metrics import compute_metrics
 from wmr.report import decimate, write_report
-from wmr.sim import COLUMNS, ExperimentConfig, RunResult, simulate
+from wmr.sim import COLUMNS, RunResult, simulate
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 SETTLE = 4.0

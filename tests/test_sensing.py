@@ -7,10 +7,11 @@ import math
 import numpy as np
 import pytest
 
+from wmr.config import ExperimentConfig
 from wmr.errors import ConfigError
 from wmr.metrics import compute_metrics
 from wmr.sensing import TICKS_PER_REV, CameraModel, ClockMap, PoseSpread, camera_frames, encoder_speeds
-from wmr.sim import ExperimentConfig, simulate
+from wmr.sim import simulate
 
 LIMIT = 10.0
 
@@ -58,7 +59,7 @@ def test_bad_camera_settings_are_named(kw: dict[str, float], needle: str) -> Non
     ],
 )
 def test_bad_experiment_sensing_settings_are_named(kw: dict[str, object], needle: str) -> None:
-    from wmr.sim import resolve
+    from wmr.config import resolve
 
     with pytest.raises(ConfigError, match=needle):
         resolve(ExperimentConfig(**kw))  # type: ignore[arg-type]

@@ -18,9 +18,10 @@ from typing import Any
 
 import numpy as np
 
+from wmr.config import ExperimentConfig, Resolved, resolve
 from wmr.errors import ConfigError
 from wmr.metrics import compute_metrics
-from wmr.sim import COLUMNS, ExperimentConfig, Resolved, RunResult, resolve, simulate
+from wmr.sim import COLUMNS, RunResult, simulate
 
 
 def json_ready(obj: Any) -> Any:

@@ -26,10 +26,11 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from wmr.config import ExperimentConfig
 from wmr.errors import ConfigError
 from wmr.metrics import compute_metrics
 from wmr.params import DEFAULT_ROBOT
-from wmr.sim import ExperimentConfig, simulate
+from wmr.sim import simulate
 
 #: The runs a setting is judged on: (label, trajectory, trajectory parameters, judged on steps).
 COURSES: tuple[tuple[str, str, dict[str, Any], bool], ...] = (
