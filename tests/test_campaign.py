@@ -544,7 +544,7 @@ def test_the_robustness_table_holds_each_runs_metrics(camera: Path) -> None:
 def test_a_single_camera_setting_draws_no_robustness_map(noisy: Path, camera: Path, tmp_path: Path) -> None:
     import shutil
 
-    from wmr.campaign import robustness_map
+    from wmr.robustness import robustness_map
 
     assert not (noisy / "robustness.png").exists()
     assert "Robustness map" not in (noisy / "summary.md").read_text()
@@ -560,7 +560,7 @@ def test_a_single_camera_setting_draws_no_robustness_map(noisy: Path, camera: Pa
 
 
 def test_robustness_map_splits_what_varies_and_averages_the_seeds() -> None:
-    from wmr.campaign import robustness_map
+    from wmr.robustness import robustness_map
 
     base = {"controller": "dob", "controller_params": {}, "trajectory_params": {}, "disturbance": "none",
             "load_kg": 0.0, "control_hz": 50.0, "camera_hz": 50.0, "pose_jitter_s": 0.0, "pose_dropout": 0.0,
@@ -589,7 +589,7 @@ def test_robustness_map_splits_what_varies_and_averages_the_seeds() -> None:
 
 
 def test_noise_levels_are_labelled_in_mm_and_degrees() -> None:
-    from wmr.campaign import noise_label
+    from wmr.robustness import noise_label
 
     assert noise_label((0.0, 0.0)) == "0"
     assert noise_label((0.0005, 0.0035)) == "0.5 mm / 0.2°"

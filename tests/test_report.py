@@ -133,7 +133,7 @@ def test_robustness_map_writes_every_cell_with_a_run(tmp_path: Path, monkeypatch
     """Two groups x three controllers: a cell without runs stays blank, a diverged one says "–"."""
     from matplotlib.axes import Axes
 
-    from wmr.campaign import RobustnessMap
+    from wmr.robustness import RobustnessMap
     from wmr.report import write_robustness
 
     groups, controllers = ("circle", "eight"), ("dob", "nodob", "dob L1=20 L2=20")

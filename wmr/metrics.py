@@ -7,6 +7,7 @@ does not flatter or hurt a controller's score. "Steady" means t >= settle_s.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Mapping
 from typing import Any
 
 import numpy as np
@@ -22,6 +23,11 @@ def _rms(x: np.ndarray) -> float:
 
 def _max(x: np.ndarray) -> float:
     return float(np.max(x)) if x.size else math.nan
+
+
+def finite_values(rows: Iterable[Mapping[str, Any]], key: str) -> list[float]:
+    """The finite values of metric ``key`` over several runs' rows (a diverged or missing one left out)."""
+    return [float(r[key]) for r in rows if isinstance(r.get(key), (int, float)) and math.isfinite(r[key])]
 
 
 def compute_metrics(run: RunResult, settle_s: float, wheel_speed_limit: float) -> dict[str, Any]:

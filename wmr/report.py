@@ -12,7 +12,7 @@ import itertools
 import math
 import pathlib
 import textwrap
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from matplotlib import colormaps
@@ -24,10 +24,9 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 from matplotlib.ticker import FuncFormatter
 
+from wmr.controllers import controller_label
+from wmr.robustness import ROBUSTNESS_METRICS, RobustnessMap, noise_label
 from wmr.sim import COLUMNS, RunResult
-
-if TYPE_CHECKING:
-    from wmr.campaign import RobustnessMap
 
 #: At most about this many points per plotted line.
 MAX_POINTS = 4000
@@ -266,13 +265,11 @@ def write_comparison(cells: list[dict[str, Any]], path: pathlib.Path, title: str
     """``comparison.png``: steady RMS error against the payload, one line per controller.
 
     One panel per trajectory / disturbance (and rate or duration where those vary); each point
-    is a cell's mean (see :func:`wmr.campaign.cell_stats`) with a bar from its min to its max
+    is a cell's mean (see :func:`wmr.campaign.summary.cell_stats`) with a bar from its min to its max
     over repetitions; a controller run with other gains is a line of its own. When the payload
     is the same everywhere the x axis is the control rate, and when neither varies, the
     controllers side by side. Diverged runs are left out (the summary table marks them).
     """
-    from wmr.campaign import controller_label
-
     xkey = comparison_axis(cells)
     panel_keys = [
         k for k in _PANEL_KEYS if k != xkey and (k in ("trajectory", "disturbance") or len({c[k] for c in cells}) > 1)
@@ -362,15 +359,13 @@ def _log_norm(values: list[float]) -> LogNorm:
 def write_robustness(rmap: RobustnessMap, path: pathlib.Path, title: str) -> None:
     """``robustness.png``: heat maps of each controller's figures over camera latency and noise.
 
-    One column per controller; per group of :class:`wmr.campaign.RobustnessMap` (a trajectory,
+    One column per controller; per group of :class:`wmr.robustness.RobustnessMap` (a trajectory,
     and the other settings that vary) a row per metric of ``ROBUSTNESS_METRICS``: the steady
     RMS error in mm and the largest steady command step in rad/s. x is the latency (ms) and y
     the noise, as categories; each cell is the mean over its runs, written in the cell, "–"
     when no run gave a finite value, blank without runs. Each metric has one log colour scale
     over the whole figure, so colours compare across controllers and groups.
     """
-    from wmr.campaign import ROBUSTNESS_METRICS, noise_label
-
     nlat, nnoise = len(rmap.latencies), len(rmap.noises)
     panels = list(itertools.product(rmap.groups, rmap.controllers))
     has_run = {p: np.zeros((nnoise, nlat), dtype=bool) for p in panels}

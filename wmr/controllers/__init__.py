@@ -20,6 +20,7 @@ __all__ = [
     "Controller",
     "ControllerStatus",
     "clamp_wheels",
+    "controller_label",
     "make_controller",
 ]
 
@@ -77,6 +78,17 @@ def make_controller(
             raise ConfigError(f"controller {name} has no parameter {key!r}; it takes {sorted(fields)}")
         values[key] = _coerce(key, raw, fields[key].type)
     return Controller(law_cls(params_cls(**values), name=name))
+
+
+def controller_label(row: Mapping[str, Any]) -> str:
+    """A run's controller with the gains it set, e.g. ``dob L1=20 L2=20``.
+
+    ``row`` is a summary row or cell: its ``controller`` name and ``controller_params``.
+    """
+    params = row.get("controller_params") or {}
+    return " ".join(
+        [str(row["controller"]), *(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in params.items())]
+    )
 
 
 def _coerce(key: str, raw: Any, annotation: Any) -> Any:
