@@ -120,6 +120,66 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
+def ekf_predict(
+    prm: EstimatorParams, x: np.ndarray, p: np.ndarray | None, dt: float, w_r: float, w_l: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The EKF's prediction: state (and covariance, if given) ``dt`` s later, wheels at (w_r, w_l) rad/s."""
+    if dt <= 0.0:
+        return x, p  # type: ignore[return-value]
+    r, b = prm.r, prm.b
+    th, bv, bw, eta = x[2], x[3], x[4], x[5]
+    v = r * (w_r + w_l) / 2.0 + bv
+    w = r * (w_r - w_l) / (2.0 * b) + bw
+    thm = th + 0.5 * w * dt
+    c, s = math.cos(thm), math.sin(thm)
+    xn = np.array([
+        x[0] + (v * c - eta * s) * dt,
+        x[1] + (v * s + eta * c) * dt,
+        th + w * dt,
+        bv, bw, eta,
+    ])  # fmt: skip
+    if p is None:
+        return xn, p  # type: ignore[return-value]
+    # Jacobian of the step in the state, and in the wheel speeds (for their noise).
+    dxdth = (-v * s - eta * c) * dt
+    dydth = (v * c - eta * s) * dt
+    f = np.eye(6)
+    f[0, 2], f[1, 2] = dxdth, dydth
+    f[0, 3], f[1, 3] = c * dt, s * dt
+    f[0, 4], f[1, 4], f[2, 4] = 0.5 * dt * dxdth, 0.5 * dt * dydth, dt
+    f[0, 5], f[1, 5] = -s * dt, c * dt
+    # v and w from the wheels: dv = r/2 (dw_r + dw_l), dw = r/(2b) (dw_r - dw_l)
+    var_v = 0.5 * (r * prm.wheel_sigma) ** 2
+    var_w = var_v / (b * b)
+    g_v = np.array([c * dt, s * dt, 0.0])
+    g_w = np.array([0.5 * dt * dxdth, 0.5 * dt * dydth, dt])
+    q = np.zeros((6, 6))
+    q[:3, :3] = var_v * np.outer(g_v, g_v) + var_w * np.outer(g_w, g_w)
+    q[0, 0] += prm.pose_walk_m**2 * dt
+    q[1, 1] += prm.pose_walk_m**2 * dt
+    q[3, 3] = prm.slip_v_walk**2 * dt
+    q[4, 4] = prm.slip_w_walk**2 * dt
+    q[5, 5] = prm.slip_lat_walk**2 * dt
+    return xn, f @ p @ f.T + q
+
+
+def ekf_update(x: np.ndarray, p: np.ndarray, z: np.ndarray, r_meas: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """The EKF's update: posterior after the pose z = (x, y, theta) with noise ``r_meas``, and its
+    normalised innovation squared."""
+    nu = z - x[:3]
+    nu[2] = _wrap(nu[2])
+    s = p[:3, :3] + r_meas
+    s_inv = np.linalg.inv(s)
+    nis = float(nu @ s_inv @ nu)
+    k = p[:, :3] @ s_inv
+    xn = x + k @ nu
+    ikh = np.eye(6)
+    ikh[:, :3] -= k
+    # Joseph form: stays symmetric and positive definite with small measurement noise.
+    pn = ikh @ p @ ikh.T + k @ r_meas @ k.T
+    return xn, pn, nis
+
+
 class WheelLog:
     """The wheel-speed samples of the last few seconds, for the mean over an interval."""
 
@@ -241,7 +301,7 @@ class SlipEkf:
         while i0 > 1 and h[i0 - 1].kind == 1:
             i0 -= 1
         if i0 == len(h):
-            x, p = self._predict(h[-1].x, h[-1].p, t - h[-1].t, w_r, w_l)
+            x, p = ekf_predict(self.p, h[-1].x, h[-1].p, t - h[-1].t, w_r, w_l)
             h.append(_Entry(t, 0, (w_r, w_l, 0.0), x, p))
         else:
             tail = h[i0:]
@@ -274,8 +334,8 @@ class SlipEkf:
         x, p = base.x, base.p
         if t_capture > base.t:
             w = self._wheels_after(i)
-            x, p = self._predict(x, p, t_capture - base.t, *w)
-        x_new, p_new, nis = self._update(x, p, z)
+            x, p = ekf_predict(self.p, x, p, t_capture - base.t, *w)
+        x_new, p_new, nis = ekf_update(x, p, z, self._r_meas)
         self._nis = nis
         if nis > self._gate:
             self.rejected += 1
@@ -312,7 +372,7 @@ class SlipEkf:
         last = self._hist[-1]
         x = last.x
         if t > last.t:
-            x, _ = self._predict(x, None, t - last.t, *self._wheels)
+            x, _ = ekf_predict(self.p, x, None, t - last.t, *self._wheels)
         off = self._offset_at(t)
         return Pose(float(x[0] + off[0]), float(x[1] + off[1]), float(x[2] + off[2]))
 
@@ -348,7 +408,7 @@ class SlipEkf:
         for t_end, wr, wl in self._wheel_log.samples:
             if t_end > t:
                 last = self._hist[-1]
-                xn, pn = self._predict(last.x, last.p, t_end - last.t, wr, wl)
+                xn, pn = ekf_predict(self.p, last.x, last.p, t_end - last.t, wr, wl)
                 self._hist.append(_Entry(t_end, 0, (wr, wl, 0.0), xn, pn))
         self._offset[:] = 0.0
         self._offset_t = math.nan
@@ -359,7 +419,7 @@ class SlipEkf:
     def _carried(self, e: _Entry, t: float, wheels: tuple[float, float]) -> np.ndarray:
         """Entry ``e``'s state carried to time ``t`` on ``wheels``: what the output showed for
         ``t`` before a correction (compared at the same instant, a correction is not motion)."""
-        return self._predict(e.x, None, t - e.t, *wheels)[0] if t > e.t else e.x
+        return ekf_predict(self.p, e.x, None, t - e.t, *wheels)[0] if t > e.t else e.x
 
     def _wheels_after(self, i: int) -> tuple[float, float]:
         """The wheel speeds acting just after entry i-1: the next wheel sample's, else the newest."""
@@ -373,12 +433,12 @@ class SlipEkf:
         for e in tail:
             last = self._hist[-1]
             if e.kind == 0:
-                x, p = self._predict(last.x, last.p, e.t - last.t, e.data[0], e.data[1])
+                x, p = ekf_predict(self.p, last.x, last.p, e.t - last.t, e.data[0], e.data[1])
             else:
                 x, p = last.x, last.p
                 if e.t > last.t:
-                    x, p = self._predict(x, p, e.t - last.t, *self._wheels_after_time(tail, e.t))
-                x, p, _ = self._update(x, p, np.array(e.data))
+                    x, p = ekf_predict(self.p, x, p, e.t - last.t, *self._wheels_after_time(tail, e.t))
+                x, p, _ = ekf_update(x, p, np.array(e.data), self._r_meas)
             self._hist.append(_Entry(e.t, e.kind, e.data, x, p))
 
     def _wheels_after_time(self, tail: list[_Entry], t: float) -> tuple[float, float]:
@@ -386,64 +446,6 @@ class SlipEkf:
             if e.kind == 0 and e.t >= t:
                 return e.data[0], e.data[1]
         return self._wheels
-
-    def _predict(
-        self, x: np.ndarray, p: np.ndarray | None, dt: float, w_r: float, w_l: float
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """State (and covariance, if given) ``dt`` s later with the wheels at (w_r, w_l) rad/s."""
-        if dt <= 0.0:
-            return x, p  # type: ignore[return-value]
-        prm = self.p
-        r, b = prm.r, prm.b
-        th, bv, bw, eta = x[2], x[3], x[4], x[5]
-        v = r * (w_r + w_l) / 2.0 + bv
-        w = r * (w_r - w_l) / (2.0 * b) + bw
-        thm = th + 0.5 * w * dt
-        c, s = math.cos(thm), math.sin(thm)
-        xn = np.array([
-            x[0] + (v * c - eta * s) * dt,
-            x[1] + (v * s + eta * c) * dt,
-            th + w * dt,
-            bv, bw, eta,
-        ])  # fmt: skip
-        if p is None:
-            return xn, p  # type: ignore[return-value]
-        # Jacobian of the step in the state, and in the wheel speeds (for their noise).
-        dxdth = (-v * s - eta * c) * dt
-        dydth = (v * c - eta * s) * dt
-        f = np.eye(6)
-        f[0, 2], f[1, 2] = dxdth, dydth
-        f[0, 3], f[1, 3] = c * dt, s * dt
-        f[0, 4], f[1, 4], f[2, 4] = 0.5 * dt * dxdth, 0.5 * dt * dydth, dt
-        f[0, 5], f[1, 5] = -s * dt, c * dt
-        # v and w from the wheels: dv = r/2 (dw_r + dw_l), dw = r/(2b) (dw_r - dw_l)
-        var_v = 0.5 * (r * prm.wheel_sigma) ** 2
-        var_w = var_v / (b * b)
-        g_v = np.array([c * dt, s * dt, 0.0])
-        g_w = np.array([0.5 * dt * dxdth, 0.5 * dt * dydth, dt])
-        q = np.zeros((6, 6))
-        q[:3, :3] = var_v * np.outer(g_v, g_v) + var_w * np.outer(g_w, g_w)
-        q[0, 0] += prm.pose_walk_m**2 * dt
-        q[1, 1] += prm.pose_walk_m**2 * dt
-        q[3, 3] = prm.slip_v_walk**2 * dt
-        q[4, 4] = prm.slip_w_walk**2 * dt
-        q[5, 5] = prm.slip_lat_walk**2 * dt
-        return xn, f @ p @ f.T + q
-
-    def _update(self, x: np.ndarray, p: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-        """Posterior after the pose z = (x, y, theta), and its normalised innovation squared."""
-        nu = z - x[:3]
-        nu[2] = _wrap(nu[2])
-        s = p[:3, :3] + self._r_meas
-        s_inv = np.linalg.inv(s)
-        nis = float(nu @ s_inv @ nu)
-        k = p[:, :3] @ s_inv
-        xn = x + k @ nu
-        ikh = np.eye(6)
-        ikh[:, :3] -= k
-        # Joseph form: stays symmetric and positive definite with small measurement noise.
-        pn = ikh @ p @ ikh.T + k @ self._r_meas @ k.T
-        return xn, pn, nis
 
     def _trim(self, now: float) -> None:
         """Drop history older than ``history_s`` (keeping one entry to restart from)."""
