@@ -22,6 +22,7 @@ __all__ = [
     "clamp_wheels",
     "controller_label",
     "make_controller",
+    "register_controller",
 ]
 
 # name -> (params class, law class, defaults that define the variant, one-line description)
@@ -78,6 +79,29 @@ def make_controller(
             raise ConfigError(f"controller {name} has no parameter {key!r}; it takes {sorted(fields)}")
         values[key] = _coerce(key, raw, fields[key].type)
     return Controller(law_cls(params_cls(**values), name=name))
+
+
+def register_controller(
+    name: str,
+    params_cls: type,
+    law_cls: Callable[..., ControlLaw],
+    description: str,
+    variant: Mapping[str, Any] | None = None,
+) -> None:
+    """Make a control law known by ``name`` to :func:`make_controller` (so to every run).
+
+    ``params_cls`` is a dataclass of the law's gains that takes ``r``, ``b`` and
+    ``wheel_speed_limit`` (the robot's, filled in by make_controller); ``law_cls(params, name=)``
+    builds the law (see :class:`ControlLaw`); ``variant`` holds gains that define this variant.
+    ConfigError if the name is taken. ``examples/03_custom_controller.py`` shows one.
+    """
+    if name in CONTROLLERS:
+        raise ConfigError(f"a controller named {name!r} exists already")
+    fields = {f.name for f in dataclasses.fields(params_cls)}
+    missing = {"r", "b", "wheel_speed_limit"} - fields
+    if missing:
+        raise ConfigError(f"controller {name}: its parameters need the robot's {sorted(missing)}")
+    CONTROLLERS[name] = (params_cls, law_cls, dict(variant or {}), description)
 
 
 def controller_label(row: Mapping[str, Any]) -> str:
