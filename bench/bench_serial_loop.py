@@ -2,7 +2,7 @@
 
 Two stacks side by side on their own loopback routers, same run, same machine:
 
-- serial: ``wmr up --services simulator,motor_bridge,controller`` — controller -> bridge ->
+- serial: ``wmr up --services simulator,motor-bridge,controller`` — controller -> bridge ->
   pty -> emulated MCU (the firmware's logic) -> motors, as on hardware;
 - direct: ``wmr up --services simulator,controller`` — the simulator takes the wheel commands.
 
@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 
 PY = sys.executable
-STACKS = {"serial": "simulator,motor_bridge,controller", "direct": "simulator,controller"}
+STACKS = {"serial": "simulator,motor-bridge,controller", "direct": "simulator,controller"}
 
 
 def free_port() -> int:
@@ -37,14 +37,14 @@ def free_port() -> int:
 
 def wmr(*args: str, **kw: object) -> subprocess.Popen[str]:
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    return subprocess.Popen([PY, "-m", "wmr", *args], text=True, env=env, **kw)  # type: ignore[call-overload, no-any-return]
+    return subprocess.Popen([PY, "-m", "cli", *args], text=True, env=env, **kw)  # type: ignore[call-overload, no-any-return]
 
 
 def wait_healthy(robot: str, endpoint: str, services: str, timeout: float = 60.0) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         ok = subprocess.run(
-            [PY, "-m", "wmr", "health", "--robot", robot, "--connect", endpoint, *services.split(",")],
+            [PY, "-m", "cli", "health", "--robot", robot, "--connect", endpoint, *services.split(",")],
             capture_output=True,
             text=True,
         )

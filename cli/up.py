@@ -25,22 +25,11 @@ from typing import IO
 
 import zenoh
 
+from services.common import liveliness
 from services.common.node import DEFAULT_ROUTER, ZenohSettings, zenoh_config
+from services.common.stack import DEFAULT_SERVICES, SIM_GAINS
 from wmr import keys
 from wmr.errors import ConfigError
-from wmr.params import InnerLoopParams, MotorParams, RobotParams, design_inner_loop
-
-#: The simulated stack, in start order. Poses take the camera path: the simulator publishes no
-#: poses of its own, camera-sim renders frames from sim/truth and vision tracks them. With both the
-#: simulator and motor_bridge in it, wheel commands take the hardware path: controller ->
-#: motor_bridge -> serial (a pty) -> the simulator's emulated microcontroller -> motors. Without
-#: motor_bridge (``--services simulator,controller``) the simulator takes wheels/cmd directly.
-SIM_STACK: tuple[str, ...] = ("simulator", "camera-sim", "vision", "motor_bridge", "controller")
-#: The inner-loop gains of the simulator's emulated MCU (wmr.params' design for the default robot),
-#: which the bridge sends to the real firmware with ``--mcu simavr``.
-SIM_GAINS: tuple[float, float] = design_inner_loop(RobotParams(), MotorParams(), InnerLoopParams())
-#: What `wmr up` starts by default: the stack and the web dashboard.
-DEFAULT_SERVICES: tuple[str, ...] = (*SIM_STACK, "dashboard")
 
 
 def _die_with_parent(parent: int) -> Callable[[], None] | None:
@@ -76,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="wmr up",
         description="Start a zenoh router and the simulated stack (simulator with an emulated wheel MCU on a pty, "
-        "camera-sim, vision, motor_bridge, controller) and the dashboard; Ctrl-C stops all. "
+        "camera-sim, vision, motor-bridge, controller) and the dashboard; Ctrl-C stops all. "
         "--services simulator,controller: direct path, the simulator's own poses.",
     )
     p.add_argument("--robot", default=os.environ.get("WMR_ROBOT", "sim"), help="robot name (default sim)")
@@ -113,7 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--mcu",
         choices=("emulator", "simavr"),
         default="emulator",
-        help="the wheel MCU behind motor_bridge: emulator (the firmware's logic in Python, default) or simavr "
+        help="the wheel MCU behind motor-bridge: emulator (the firmware's logic in Python, default) or simavr "
         "(the Uno build of firmware/wmr_dob_fw running in simavr; needs the AVR toolchain and simavr, "
         "see firmware/README.md)",
     )
@@ -140,7 +129,7 @@ class Supervisor:
         self.stopping = False
         log_dir = Path(args.log_dir)
         log_dir.mkdir(parents=True, exist_ok=True)
-        names = [s.strip() for s in args.services.split(",") if s.strip()]
+        names = [keys.service_name(s.strip()) for s in args.services.split(",") if s.strip()]
         if getattr(args, "tuned", None):
             from wmr.tune import load_tuning
 
@@ -150,10 +139,10 @@ class Supervisor:
         #: a crash within this stack, never one of a previous stack unless --resume
         self.stack_id = uuid.uuid4().hex[:12]
         self.dashboard_url = ""  #: where the dashboard serves (from its config file and env), if it runs
-        serial = "simulator" in names and "motor_bridge" in names
+        serial = "simulator" in names and "motor-bridge" in names
         mcu = getattr(args, "mcu", "emulator")
         if mcu == "simavr" and not serial:
-            raise ConfigError("--mcu simavr needs the simulator and motor_bridge in --services (the hardware path)")
+            raise ConfigError("--mcu simavr needs the simulator and motor-bridge in --services (the hardware path)")
         if mcu == "simavr":
             from services.simulator.simavr import build
 
@@ -161,12 +150,12 @@ class Supervisor:
         #: where the simulator's emulated MCU puts a symlink to its pty, for the bridge
         self.pty_link = (log_dir / f"{self.robot}.mcu-pty").resolve()
         for name in names:
-            argv = [sys.executable, "-m", "wmr", name, "--robot", self.robot, "--connect", self.endpoint]
+            argv = [sys.executable, "-m", "cli", name, "--robot", self.robot, "--connect", self.endpoint]
             if name == "simulator" and serial:
                 argv += ["--serial", "--pty-link", str(self.pty_link)]
                 if mcu == "simavr":
                     argv += ["--mcu", "simavr"]
-            elif name == "motor_bridge":
+            elif name == "motor-bridge":
                 argv += ["--port", str(self.pty_link)]
                 if mcu == "simavr":  # the firmware boots with its own PI gains: send the simulator's design
                     argv += ["--kp", repr(SIM_GAINS[0]), "--ki", repr(SIM_GAINS[1])]
@@ -183,6 +172,9 @@ class Supervisor:
             if name in ("controller", "dashboard") and getattr(args, "tuned", None) is not None:
                 argv += ["--tuned", args.tuned]
             config = Path(args.config_dir) / f"{name}.toml" if args.config_dir else None
+            old = {v: k for k, v in keys.SERVICE_ALIASES.items()}.get(name)
+            if config is not None and not config.exists() and old and (config.parent / f"{old}.toml").exists():
+                config = config.parent / f"{old}.toml"  # a config folder of the previous release
             if config is not None and config.exists():
                 argv += ["--config", str(config)]
             else:
@@ -308,13 +300,11 @@ class Supervisor:
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # SIGHUP: its terminal was closed
             loop.add_signal_handler(sig, stop.set)
 
-        def on_alive(sample: zenoh.Sample) -> None:  # zenoh thread: hand over only
-            name = str(sample.key_expr).rsplit("/", 1)[-1]
-            alive = sample.kind == zenoh.SampleKind.PUT
+        def on_alive(name: str, alive: bool) -> None:  # zenoh thread: hand over only
             with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(self.set_alive, name, alive)
 
-        sub = router.liveliness().declare_subscriber(keys.alive_key(self.robot, "*"), on_alive, history=True)
+        sub = liveliness.watch(router, self.robot, on_alive)
         print(f"zenoh router on {self.endpoint}; robot {self.robot!r}; logs in {self.args.log_dir}/")
         if self.dashboard_url:
             print(f"dashboard: {self.dashboard_url}")
