@@ -2,14 +2,14 @@
 
 This script brings up a small simulated stack of its own on loopback: a zenoh router (in this
 process, on a free port, multicast scouting off so it meets nobody else), then the simulator and
-the controller as their own processes (``python -m wmr simulator`` / ``controller``), as ``wmr up``
+the controller as their own processes (``python -m cli simulator`` / ``controller``), as ``wmr up``
 would. It then makes one live run with ``services.common.live_run.live_run``, the code behind
 ``wmr experiment --live``: set the disturbance and the payload, reset the robot to the start
 pose, record every key to run.mcap, start, wait, stop, and write the offline files from what was
 on the wire. At the end it stops the processes it started.
 
 Against a stack that is already up (``wmr up``) the same run is one command:
-``wmr experiment --live --connect tcp/127.0.0.1:7447 --duration 20 --out runs/live``.
+``wmr experiment --live --connect tcp/127.0.0.1:7447 --duration-s 20 --out runs/live``.
 
     python examples/02_live_run.py --duration-s 20 --settle-s 10 --out /tmp/ex02
 """
@@ -42,10 +42,10 @@ def free_port() -> int:
 
 
 def start_service(name: str, *args: str, log: Path) -> subprocess.Popen[bytes]:
-    """``python -m wmr NAME ARGS`` as a process of its own, its output going to ``log``."""
+    """``python -m cli NAME ARGS`` as a process of its own, its output going to ``log``."""
     with open(log, "ab") as out:
         return subprocess.Popen(
-            [sys.executable, "-m", "wmr", name, *args],
+            [sys.executable, "-m", "cli", name, *args],
             stdout=out,
             stderr=out,
             stdin=subprocess.DEVNULL,
