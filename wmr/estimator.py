@@ -25,6 +25,10 @@ states (the slip estimate is kept: the floor has not changed). To keep camera co
 stepping the command, the output pose carries the correction's jump and lets it decay over
 ``smooth_s`` (an exponential blend; the filter itself is not delayed by it).
 
+The filter's two steps are plain functions, :func:`ekf_predict` (the kinematics above, with
+its Jacobian and process noise) and :func:`ekf_update` (the camera pose, Joseph form); the class
+keeps the history, the gate and the output smoothing around them.
+
 Everything here is pure computation: the caller owns time (every method takes it) and I/O.
 """
 
