@@ -208,7 +208,6 @@ BUILTIN_PROFILES: dict[str, DisturbanceProfile] = {
 }
 
 
-
 def register_profile(profile: DisturbanceProfile) -> None:
     """Make ``profile`` known by its name, as the built-in ones are (``disturbance = "its-name"``).
 
@@ -217,6 +216,7 @@ def register_profile(profile: DisturbanceProfile) -> None:
     if profile.name in BUILTIN_PROFILES:
         raise ConfigError(f"a disturbance profile named {profile.name!r} exists already")
     BUILTIN_PROFILES[profile.name] = profile
+
 
 #: The bounds of a profile given as data (a file or sim/disturbance): each signal's peak
 #: (abs(offset) + sum of abs(amplitude) + sum of abs(step value)), its peak rate (sum of

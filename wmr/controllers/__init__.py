@@ -1,4 +1,8 @@
-"""Tracking controllers behind one interface; :func:`make_controller` builds one by name."""
+"""Tracking controllers behind one interface; :func:`make_controller` builds one by name.
+
+A new law joins with :func:`register_controller` (see ``examples/03_custom_controller.py``), or
+with a row in :data:`CONTROLLERS` when it ships with the package (then the live controller has it too).
+"""
 
 from __future__ import annotations
 
