@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 from matplotlib._pylab_helpers import Gcf
 
+from wmr.config import ExperimentConfig
 from wmr.metrics import compute_metrics
 from wmr.report import decimate, write_report
-from wmr.sim import COLUMNS, ExperimentConfig, RunResult, simulate
+from wmr.sim import COLUMNS, RunResult, simulate
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 SETTLE = 4.0
@@ -132,7 +133,7 @@ def test_robustness_map_writes_every_cell_with_a_run(tmp_path: Path, monkeypatch
     """Two groups x three controllers: a cell without runs stays blank, a diverged one says "–"."""
     from matplotlib.axes import Axes
 
-    from wmr.campaign import RobustnessMap
+    from wmr.robustness import RobustnessMap
     from wmr.report import write_robustness
 
     groups, controllers = ("circle", "eight"), ("dob", "nodob", "dob L1=20 L2=20")

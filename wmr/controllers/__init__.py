@@ -1,4 +1,8 @@
-"""Tracking controllers behind one interface; :func:`make_controller` builds one by name."""
+"""Tracking controllers behind one interface; :func:`make_controller` builds one by name.
+
+A new law joins with :func:`register_controller` (see ``examples/03_custom_controller.py``), or
+with a row in :data:`CONTROLLERS` when it ships with the package (then the live controller has it too).
+"""
 
 from __future__ import annotations
 
@@ -9,7 +13,7 @@ from typing import Any
 
 from wmr.controllers.base import ControlLaw, Controller, ControllerStatus, clamp_wheels
 from wmr.controllers.dob import DobLaw, DobParams, SwitchingLaw
-from wmr.controllers.peers import KanayamaLaw, KanayamaParams, PurePursuitLaw, PurePursuitParams
+from wmr.controllers.kinematic import KanayamaLaw, KanayamaParams, PurePursuitLaw, PurePursuitParams
 from wmr.errors import ConfigError
 from wmr.params import RobotParams
 
@@ -20,7 +24,9 @@ __all__ = [
     "Controller",
     "ControllerStatus",
     "clamp_wheels",
+    "controller_label",
     "make_controller",
+    "register_controller",
 ]
 
 # name -> (params class, law class, defaults that define the variant, one-line description)
@@ -77,6 +83,40 @@ def make_controller(
             raise ConfigError(f"controller {name} has no parameter {key!r}; it takes {sorted(fields)}")
         values[key] = _coerce(key, raw, fields[key].type)
     return Controller(law_cls(params_cls(**values), name=name))
+
+
+def register_controller(
+    name: str,
+    params_cls: type,
+    law_cls: Callable[..., ControlLaw],
+    description: str,
+    variant: Mapping[str, Any] | None = None,
+) -> None:
+    """Make a control law known by ``name`` to :func:`make_controller` (so to every run).
+
+    ``params_cls`` is a dataclass of the law's gains that takes ``r``, ``b`` and
+    ``wheel_speed_limit`` (the robot's, filled in by make_controller); ``law_cls(params, name=)``
+    builds the law (see :class:`ControlLaw`); ``variant`` holds gains that define this variant.
+    ConfigError if the name is taken. ``examples/03_custom_controller.py`` shows one.
+    """
+    if name in CONTROLLERS:
+        raise ConfigError(f"a controller named {name!r} exists already")
+    fields = {f.name for f in dataclasses.fields(params_cls)}
+    missing = {"r", "b", "wheel_speed_limit"} - fields
+    if missing:
+        raise ConfigError(f"controller {name}: its parameters need the robot's {sorted(missing)}")
+    CONTROLLERS[name] = (params_cls, law_cls, dict(variant or {}), description)
+
+
+def controller_label(row: Mapping[str, Any]) -> str:
+    """A run's controller with the gains it set, e.g. ``dob L1=20 L2=20``.
+
+    ``row`` is a summary row or cell: its ``controller`` name and ``controller_params``.
+    """
+    params = row.get("controller_params") or {}
+    return " ".join(
+        [str(row["controller"]), *(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in params.items())]
+    )
 
 
 def _coerce(key: str, raw: Any, annotation: Any) -> Any:
