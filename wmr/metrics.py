@@ -98,3 +98,40 @@ SUMMARY_FIELDS: tuple[tuple[str, str, float], ...] = (
     ("observer_rms_error", "obs. RMS err (m/s)", 1.0),
     ("real_time_factor", "x real time", 1.0),
 )
+
+
+def format_metrics(m: dict[str, Any]) -> str:
+    """The metrics as the command line prints them, one figure a line."""
+
+    def mm(k: str) -> str:
+        v = m.get(k)
+        return "n/a" if v is None or v != v else f"{v * 1000:.3f} mm"
+
+    def num(k: str, fmt: str, unit: str) -> str:
+        v = m.get(k)
+        return "n/a" if v is None or v != v else f"{format(v, fmt)} {unit}"
+
+    steady = m.get("steady_rms_error_m")
+    empty = steady is None or steady != steady
+    return "\n".join(
+        (["note: the run ends before the settling time (--settle): no steady-state figures"] if empty else [])
+        + [
+            f"steady RMS |e|   {mm('steady_rms_error_m')}   (max {mm('steady_max_error_m')})",
+            f"whole-run RMS    {mm('rms_error_m')}   (max {mm('max_error_m')})",
+            f"max cmd step     {num('max_cmd_step_rad_s', '.3f', 'rad/s')} after settling",
+            f"max wheel speed  {m['max_wheel_speed_rad_s']:.2f} rad/s (limit {m['wheel_speed_limit_rad_s']:g})",
+            f"saturated        {100 * m['saturation_fraction']:.1f} % of steps",
+            f"observer RMS err {num('observer_rms_error', '.3g', 'm/s')}",
+            f"speed            {m['real_time_factor']:.0f}x real time ({m['wall_time_s']:.2f} s wall)",
+            f"finite           {'yes' if m['finite'] else 'NO - the run diverged'}",
+        ]
+        + (
+            [
+                f"camera           {m['pose_rate_hz']:.1f} poses/s, latency {num('pose_latency_s', '.3f', 's')} "
+                f"(median, as the controller measured it); {m.get('poses_rejected', 0)} refused by the "
+                f"estimator's gate, {m.get('estimator_reinits', 0)} re-initialisation(s)"
+            ]
+            if "pose_rate_hz" in m
+            else []
+        )
+    )

@@ -1,11 +1,13 @@
-"""``wmr experiment --live``: the offline experiment's flags, run through the running stack.
+"""One live run through the running stack: ``wmr experiment --live``, ``wmr campaign run --live``
+and the dashboard's load test all run a :class:`LiveRun`.
 
 In simulation it first sets the simulator's disturbance and payload and resets the robot to
-the run's initial pose; on hardware (no simulator alive) it says where to place the robot.
-It records every key to ``run.mcap`` in the output folder while the run lasts, then writes
-the same files as the offline command (config.json, metrics.json, timeseries.csv,
-report.png) from what was on the wire. Ctrl-C stops the run and still writes what was
-recorded.
+the run's initial pose; on hardware (no simulator alive) the command line says where to
+place the robot. It records every key to ``run.mcap`` in the output folder while the run
+lasts, then writes the same files as the offline command (config.json, metrics.json,
+timeseries.csv, report.png) from what was on the wire. Ctrl-C stops the run and still writes
+what was recorded. What the run shows as it goes is its caller's: :class:`RunEvents`
+(:class:`TerminalEvents` on a terminal, the dashboard's own for its page).
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from wmr.errors import ConfigError
 from wmr.experiment import default_title, json_ready, staged_dir, write_run_files
 from wmr.messages import (
     BridgeHealth,
+    CommandReply,
     ControllerStatusMsg,
     Message,
     PoseMsg,
@@ -48,8 +51,8 @@ from wmr.messages import (
     WheelState,
     decode,
 )
-from wmr.metrics import compute_metrics
-from wmr.model import slip_disturbance, tracking_error
+from wmr.metrics import compute_metrics, format_metrics
+from wmr.model import h_matrix, slip_disturbance, tracking_error
 from wmr.sim import COLUMNS, ExperimentConfig, Resolved, RunResult, initial_pose, resolve
 from wmr.types import Pose
 
@@ -265,8 +268,9 @@ def rows_from_wire(rs: Resolved, got: dict[str, list[Any]], t0: float) -> np.nda
         d1, d2 = slip_disturbance(te1, te2, gd_r, gd_l, eta, b)
         speed = r * (w_r + w_l) / 2 + (gd_r + gd_l) / 2
         yaw = r * (w_r - w_l) / (2 * b) + (gd_r - gd_l) / (2 * b)
-        hv1 = (te2 / b - 1) * r / 2 * cmd.right - (te2 / b + 1) * r / 2 * cmd.left
-        hv2 = -te1 * r / (2 * b) * cmd.right + te1 * r / (2 * b) * cmd.left
+        h11, h12, h21, h22 = h_matrix(te1, te2, r, b)
+        hv1 = h11 * cmd.right + h12 * cmd.left
+        hv2 = h21 * cmd.right + h22 * cmd.left
         dl1 = yaw * te2 - speed - hv1
         dl2 = -yaw * te1 - eta - hv2
         limit = rs.cfg.robot.wheel_speed_limit
@@ -375,6 +379,306 @@ def run_events(statuses: list[ControllerStatusMsg], t0: float) -> tuple[int, flo
     return trips, replaced
 
 
+class RunEvents:
+    """What a live run tells its caller as it goes, and the few things it asks of it.
+
+    The defaults do nothing (and title the report as the offline command does); the terminal
+    (:class:`TerminalEvents`) and the dashboard's load test override what they show. The
+    methods are called on the thread that runs the :class:`LiveRun`.
+    """
+
+    def replied(self, suffix: str, reply: CommandReply) -> None:
+        """A command of the run was answered (the start's check only when it is refused)."""
+
+    def may_replace(self, busy: ControllerStatusMsg) -> bool:
+        """Whether the run that is going (``busy``) may be replaced without ``replace`` set."""
+        return False
+
+    def started(self, t0: float, detail: dict[str, Any]) -> None:
+        """The controller took the start (its reply's ``detail``): the run's t = 0 is ``t0``."""
+
+    def tick(self, elapsed: float) -> None:
+        """Called about every 0.2 s while the run goes."""
+
+    def say(self, line: str) -> None:
+        """A line for the person running it (an outage, a note on the figures)."""
+
+    def finishing(self, interrupted: bool, ran_s: float) -> None:
+        """The wait is over (the run is stopped next, then its files are written)."""
+
+    def title(self, rs: Resolved, metrics: dict[str, Any]) -> str:
+        """The report's title."""
+        return default_title(rs.cfg, live=True)
+
+
+class TerminalEvents(RunEvents):
+    """``wmr experiment --live`` and ``wmr campaign run --live``: a progress bar on a terminal
+    (none with ``quiet`` or without a terminal) and every line on stderr."""
+
+    def __init__(self, duration: float, quiet: bool = False) -> None:
+        self.duration, self.quiet = duration, quiet
+        self.bar: Any = None
+
+    def tick(self, elapsed: float) -> None:
+        if self.bar is None:
+            from tqdm import tqdm
+
+            self.bar = tqdm(
+                total=round(self.duration),
+                unit="s",
+                disable=self.quiet or not sys.stderr.isatty(),
+                file=sys.stderr,
+                leave=False,
+            )
+        self.bar.n = min(round(elapsed), self.bar.total)
+        self.bar.refresh()
+
+    def say(self, line: str) -> None:
+        if self.bar is not None:
+            self.bar.write(line, file=sys.stderr)
+        else:
+            print(line, file=sys.stderr)
+
+    def finishing(self, interrupted: bool, ran_s: float) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+@dataclass
+class Recording:
+    """What listens while a run lasts: the recorder (run.mcap), the collector and the liveliness watch."""
+
+    recorder: Any
+    collector: Collector
+    watch: StackWatch
+
+    def close(self) -> dict[str, list[Any]]:
+        self.watch.close()
+        got = self.collector.close()
+        self.recorder.close()
+        return got
+
+
+@dataclass
+class LiveRun:
+    """One run through the running stack into ``out``: run.mcap and the offline command's files.
+
+    The steps, in the order :meth:`run` takes them: :meth:`check` (a run already going, the
+    controller's check of the start), :meth:`prepare` (in simulation: the disturbance, the
+    payload and the reset to the run's initial pose), :meth:`record`, :meth:`start`,
+    :meth:`wait`, :meth:`stop`, then :func:`live_results` (the metrics) and the files.
+
+    The run carries an id and ``origin``; its stop names it, so a stop never ends somebody
+    else's run. The controller ends the run by itself :data:`LIVE_END_MARGIN_S` after the
+    wait would: a crashed client does not leave the robot driving. The run follows the
+    stack's liveliness: a service that disappears is said at once, and the run ends
+    (``interrupted``, with ``interrupt_cause``) when the whole stack is gone, the controller
+    or the bridge stays away longer than ``grace_s``, another start replaces it, or (with
+    ``follow_stops``) the controller leaves it (a Stop or an E-STOP from elsewhere). Ctrl-C
+    (or :attr:`cancel`) stops it. In every case what was recorded is kept and the files are
+    written.
+    """
+
+    session: zenoh.Session
+    robot: str
+    rs: Resolved
+    out: Path
+    simulated: bool
+    connect: str = ""
+    force: bool = False
+    report: bool = True
+    replace: bool = False
+    origin: str = "script"
+    grace_s: float = OUTAGE_GRACE_S
+    follow_stops: bool = False  #: end the run when the controller leaves it (stopped or e-stopped elsewhere)
+    period: float | None = None  #: one loop of the trajectory, for ``per_loop`` in the metrics (None: none)
+    extra: dict[str, Any] = field(default_factory=dict)  #: more figures for metrics.json
+    source: str = ""  #: who ran it, for config.json's ``live`` (empty: left out)
+    events: RunEvents = field(default_factory=RunEvents)
+    run_id: str = field(default_factory=lambda: uuid.uuid4().hex[:12])
+    cancel: threading.Event = field(default_factory=threading.Event)  #: set from any thread: end the run now
+    t0: float = 0.0
+
+    def request(self) -> StartRequest:
+        cfg = self.rs.cfg
+        return StartRequest(
+            trajectory=cfg.trajectory,
+            # The resolved parameters: a waypoint file is sent as its t, x, y (the controller reads no files).
+            trajectory_params={k: v for k, v in self.rs.trajectory.params().items() if k != "name"},
+            controller=cfg.controller,
+            controller_params=dict(cfg.controller_params),
+            duration_s=cfg.duration + LIVE_END_MARGIN_S,
+            replace=self.replace,
+            run_id=self.run_id,
+            origin=self.origin,
+        )
+
+    def ask(self, suffix: str, req: Message, note: bool = True) -> dict[str, Any]:
+        """Send one command; its reply's detail, or ConfigError if it is refused."""
+        reply = query_sync(self.session, keys.key(self.robot, suffix), req, timeout=3.0)
+        if note or not reply.ok:
+            self.events.replied(suffix, reply)
+        if not reply.ok:
+            raise ConfigError(f"{keys.key(self.robot, suffix)} refused: {reply.error}")
+        return reply.detail
+
+    def check(self) -> None:
+        """ConfigError if a run is going (and may not be replaced) or the controller refuses the start."""
+        busy = None if self.replace else controller_busy(self.session, self.robot)
+        if busy is not None and not self.events.may_replace(busy):
+            who = f"run {busy.run_id!r} started by {busy.origin or 'another client'}, " if busy.run_id else ""
+            raise ConfigError(
+                f"robot {self.robot!r} is already in a run ({who}{busy.trajectory} with {busy.controller}, t_run = "
+                f"{busy.t_run:.0f} s): wait for it to end, stop it (the dashboard's Stop), or pass --replace"
+            )
+        self.replace = self.replace or busy is not None
+        # The controller checks the start first (an e-stop, a bad gain): a refused run moves nothing.
+        self.ask("controller/start", msgspec.structs.replace(self.request(), check=True), note=False)
+
+    def prepare(self) -> None:
+        """In simulation: the run's disturbance and payload, and the robot at its initial pose."""
+        cfg = self.rs.cfg
+        if self.simulated:
+            pose0 = initial_pose(self.rs.trajectory, cfg.initial_offset)
+            self.ask("sim/disturbance", SetDisturbance(profile=self.rs.profile.to_dict()))
+            self.ask("sim/payload", SetPayload(mass_kg=cfg.load_kg))
+            self.ask("sim/reset", ResetPose(x=pose0.x, y=pose0.y, theta=pose0.theta))
+        if cfg.pose_noise_m or cfg.pose_noise_rad or cfg.pose_latency_s:
+            self.events.say("note: pose noise and latency are the simulator's settings in a live run")
+
+    def record(self, folder: Path) -> Recording:
+        from services.common.recording import Recorder
+
+        recorder = Recorder(folder / "run.mcap", self.robot)
+        recorder.attach(self.session)
+        return Recording(recorder, Collector(self.session, self.robot), StackWatch(self.session, self.robot))
+
+    def start(self, rec: Recording) -> float:
+        """Start the run (the subscriptions given time to reach the router first); its t0."""
+        time.sleep(0.2)
+        detail = self.ask("controller/start", self.request())
+        self.t0 = float(detail.get("t0", time.time()))
+        rec.watch.poll(self.t0)  # the services alive at the start
+        self.events.started(self.t0, detail)
+        return self.t0
+
+    def wait(self, rec: Recording) -> str:
+        """Until the run's duration is over or it cannot go on; why it ended early ("" if it did not)."""
+        t0, grace, ev = self.t0, self.grace_s, self.events
+        started, silent_said = time.monotonic(), False
+        try:
+            while (elapsed := time.time() - t0) < self.rs.cfg.duration:
+                ev.tick(elapsed)
+                for line in rec.watch.poll(t0):
+                    ev.say(line)
+                # The controller's status comes at 10 Hz or more: a second without one is
+                # said at once (a lost router is seen this way before its lease runs out).
+                silent = time.monotonic() - rec.collector.arrival.get("controller/status", started)
+                if silent > 1.0 and not silent_said:
+                    ev.say(f"wmr: no controller status for {silent:.1f} s (t_run = {elapsed:.1f} s)")
+                    silent_said = True
+                elif silent < 1.0:
+                    silent_said = False
+                cause = (
+                    rec.watch.gone_too_long(time.time(), grace)
+                    or replaced_by(rec.collector, self.run_id, t0)
+                    or (f"no controller status for {grace:g} s" if silent > grace else "")
+                    or ("cancelled" if self.cancel.is_set() else "")
+                )
+                left = left_by(rec.collector, t0) if self.follow_stops and not cause else None
+                if left is not None:
+                    if left.reason.startswith("run finished"):
+                        return ""  # the controller's own end (a waypoint path's last point): not an interruption
+                    cause = f"the controller left the run ({left.state}: {left.reason or 'no reason given'})"
+                if cause:
+                    ev.say(f"wmr: ending the run: {cause}")
+                    return cause
+                self.cancel.wait(0.2)
+        except KeyboardInterrupt:
+            return "Ctrl-C"
+        return ""
+
+    def stop(self, rec: Recording, cause: str) -> None:
+        """Stop our run, unless the stack is gone or the run is already over (stopped or e-stopped)."""
+        if cause.startswith("the whole stack") or left_by(rec.collector, self.t0) is not None:
+            return
+        try:
+            reply = query_sync(
+                self.session, keys.key(self.robot, "controller/stop"), StopRequest(run_id=self.run_id), timeout=3.0
+            )
+            self.events.replied("controller/stop", reply)
+            if not reply.ok:
+                self.events.say(f"wmr: controller/stop: {reply.error}")
+        except Exception as exc:  # the stack may be gone: keep what was recorded all the same
+            self.events.say(f"wmr: could not stop the run ({exc}); the controller ends it by itself")
+
+    def run(self) -> dict[str, Any]:
+        """All the steps; the run's metrics. Raises ConfigError if the stack refuses a request
+        before the start, or if a run is already going and may not be replaced (nothing is
+        reset or started then)."""
+        self.check()
+        self.prepare()
+        with staged_dir(self.out, self.force) as tmp:
+            rec = self.record(tmp)
+            try:
+                self.start(rec)
+            except BaseException:
+                rec.close()
+                raise
+            cause = self.wait(rec)
+            self.events.finishing(bool(cause), time.time() - self.t0)
+            self.stop(rec, cause)
+            time.sleep(0.1)
+            rec.watch.poll(self.t0)
+            got = rec.close()
+            run, metrics, config = live_results(self, got, rec.watch.outages, cause)
+            title = self.events.title(self.rs, metrics) if self.report else None
+            write_run_files(tmp, config, run, metrics, self.rs.cfg.settle_s, title)
+        return metrics
+
+
+def live_results(
+    lr: LiveRun, got: dict[str, list[Any]], outages: list[Outage], cause: str
+) -> tuple[RunResult, dict[str, Any], dict[str, Any]]:
+    """The run's rows, metrics and config (for config.json) from what was on the wire."""
+    cfg, t0, run_id, say = lr.rs.cfg, lr.t0, lr.run_id, lr.events.say
+    ours = [st for st in got["controller/status"] if st.run_id in ("", run_id)]
+    data = rows_from_wire(lr.rs, {**got, "controller/status": ours}, t0)
+    wall = max(time.time() - t0, 1e-9)
+    run = RunResult(data, wall, bool(np.isfinite(data[:, : COLUMNS.index("saturated")]).all()), {}, period=lr.period)
+    metrics = compute_metrics(run, cfg.settle_s, cfg.robot.wheel_speed_limit)
+    metrics["real_time_factor"] = metrics["sim_time_s"] / wall
+    trips, replaced = run_events(ours, t0)
+    metrics["deadman_trips"] = trips
+    if cause.startswith("replaced"):
+        replaced = replaced if replaced is not None else round(time.time() - t0, 1)
+    metrics["replaced_at_t_run_s"] = replaced
+    metrics["interrupted"] = bool(cause)
+    metrics["interrupt_cause"] = cause or None
+    metrics["run_id"] = run_id
+    metrics["pose_rate_hz"] = len(got["pose"]) / wall
+    metrics.update(fault_figures(got, t0, outages))
+    if trips:
+        say(
+            f"note: the controller's deadman zeroed the wheels {trips} time(s) (poses later than its "
+            "limit: a stalled camera, tracker or machine); see the controller's log"
+        )
+    metrics.update(camera_figures(got["controller/status"], t0))
+    metrics.update(lr.extra)
+    rate = metrics["steps"] / max(metrics["sim_time_s"], 1e-9)
+    if not cause and abs(rate - cfg.control_hz) > 0.1 * cfg.control_hz:
+        say(
+            f"note: the controller stepped at {rate:.1f} Hz, not the configured {cfg.control_hz:g} Hz "
+            f"(poses came at {metrics['pose_rate_hz']:.1f} Hz; with its estimator the controller steps "
+            "once per wheel state, without it once per pose)"
+        )
+    live = {"robot": lr.robot, "connect": lr.connect, "simulated": lr.simulated, "t0": t0, "run_id": run_id}
+    if lr.source:
+        live["source"] = lr.source
+    return run, metrics, {**lr.rs.to_dict(), "live": live}
+
+
 def live_run(
     session: zenoh.Session,
     robot: str,
@@ -390,153 +694,33 @@ def live_run(
     origin: str = "script",
     grace_s: float = OUTAGE_GRACE_S,
 ) -> dict[str, Any]:
-    """One run through the stack into ``out`` (run.mcap and the offline files); its metrics.
-
-    The run carries an id and ``origin``; its stop names it, so a stop never ends somebody
-    else's run. It follows the stack's liveliness: a service that disappears is reported at
-    once, and the run ends (``interrupted``, with ``interrupt_cause``) when the whole stack is
-    gone or the controller or the bridge stays away longer than ``grace_s``. Ctrl-C stops it.
-    In every case what was recorded is kept and the files are written. Raises ConfigError if
-    the stack refuses a request before the start, or if a run is already going and ``replace``
-    is not set (nothing is reset or started then).
-    """
-    from tqdm import tqdm
-
-    from services.common.recording import Recorder
-
-    cfg = rs.cfg
-    pose0 = initial_pose(rs.trajectory, cfg.initial_offset)
-    busy = None if replace else controller_busy(session, robot)
-    if busy is not None:
-        who = f"run {busy.run_id!r} started by {busy.origin or 'another client'}, " if busy.run_id else ""
-        raise ConfigError(
-            f"robot {robot!r} is already in a run ({who}{busy.trajectory} with {busy.controller}, t_run = "
-            f"{busy.t_run:.0f} s): wait for it to end, stop it (the dashboard's Stop), or pass --replace"
-        )
-    run_id = uuid.uuid4().hex[:12]
-    start = StartRequest(
-        trajectory=cfg.trajectory,
-        # The resolved parameters: a waypoint file is sent as its t, x, y (the controller reads no files).
-        trajectory_params={k: v for k, v in rs.trajectory.params().items() if k != "name"},
-        controller=cfg.controller,
-        controller_params=dict(cfg.controller_params),
-        # The controller ends the run by itself shortly after we would: a crashed or killed
-        # script does not leave the robot driving.
-        duration_s=cfg.duration + LIVE_END_MARGIN_S,
+    """One :class:`LiveRun` from a terminal (a progress bar, lines on stderr); its metrics."""
+    run = LiveRun(
+        session,
+        robot,
+        rs,
+        out,
+        simulated,
+        connect=connect,
+        force=force,
+        report=report,
         replace=replace,
-        run_id=run_id,
         origin=origin,
+        grace_s=grace_s,
+        events=TerminalEvents(rs.cfg.duration, quiet),
     )
-    # The controller checks the start first (an e-stop, a bad gain): a refused run moves nothing.
-    ask(session, robot, "controller/start", msgspec.structs.replace(start, check=True))
-    if simulated:
-        ask(session, robot, "sim/disturbance", SetDisturbance(profile=rs.profile.to_dict()))
-        ask(session, robot, "sim/payload", SetPayload(mass_kg=cfg.load_kg))
-        ask(session, robot, "sim/reset", ResetPose(x=pose0.x, y=pose0.y, theta=pose0.theta))
-    if cfg.pose_noise_m or cfg.pose_noise_rad or cfg.pose_latency_s:
-        print("note: pose noise and latency are the simulator's settings in a live run", file=sys.stderr)
-    interrupted, cause = False, ""
-    with staged_dir(out, force) as tmp:
-        recorder = Recorder(tmp / "run.mcap", robot)
-        recorder.attach(session)
-        collector = Collector(session, robot)
-        watch = StackWatch(session, robot)
-        try:
-            time.sleep(0.2)  # let the subscriptions reach the router before the run starts
-            detail = ask(session, robot, "controller/start", start)
-        except BaseException:
-            watch.close()
-            collector.close()
-            recorder.close()
-            raise
-        t0 = float(detail.get("t0", time.time()))
-        watch.poll(t0)  # the services alive at the start
-        started, silent_said = time.monotonic(), False
-        try:
-            with tqdm(
-                total=round(cfg.duration),
-                unit="s",
-                disable=quiet or not sys.stderr.isatty(),
-                file=sys.stderr,
-                leave=False,
-            ) as bar:
-                while (elapsed := time.time() - t0) < cfg.duration:
-                    bar.n = min(round(elapsed), bar.total)
-                    bar.refresh()
-                    for line in watch.poll(t0):
-                        bar.write(line, file=sys.stderr)
-                    # The controller's status comes at 10 Hz or more: a second without one is
-                    # said at once (a lost router is seen this way before its lease runs out).
-                    silent = time.monotonic() - collector.arrival.get("controller/status", started)
-                    if silent > 1.0 and not silent_said:
-                        bar.write(
-                            f"wmr: no controller status for {silent:.1f} s (t_run = {elapsed:.1f} s)", file=sys.stderr
-                        )
-                        silent_said = True
-                    elif silent < 1.0:
-                        silent_said = False
-                    cause = (
-                        watch.gone_too_long(time.time(), grace_s)
-                        or replaced_by(collector, run_id, t0)
-                        or (f"no controller status for {grace_s:g} s" if silent > grace_s else "")
-                    )
-                    if cause:
-                        interrupted = True
-                        bar.write(f"wmr: ending the run: {cause}", file=sys.stderr)
-                        break
-                    time.sleep(0.2)
-        except KeyboardInterrupt:
-            interrupted, cause = True, "Ctrl-C"
-        if not cause.startswith("the whole stack"):
-            try:
-                reply = query_sync(session, keys.key(robot, "controller/stop"), StopRequest(run_id=run_id), timeout=3.0)
-                if not reply.ok:
-                    print(f"wmr: controller/stop: {reply.error}", file=sys.stderr)
-            except Exception as exc:  # the stack may be gone: keep what was recorded all the same
-                print(f"wmr: could not stop the run ({exc}); the controller ends it by itself", file=sys.stderr)
-        time.sleep(0.1)
-        watch.poll(t0)
-        watch.close()
-        got = collector.close()
-        recorder.close()
-        ours = [st for st in got["controller/status"] if st.run_id in ("", run_id)]
-        data = rows_from_wire(rs, {**got, "controller/status": ours}, t0)
-        wall = max(time.time() - t0, 1e-9)
-        poses = len(got["pose"])
-        run = RunResult(data, wall, bool(np.isfinite(data[:, : COLUMNS.index("saturated")]).all()), {})
-        metrics = compute_metrics(run, cfg.settle_s, cfg.robot.wheel_speed_limit)
-        metrics["real_time_factor"] = metrics["sim_time_s"] / wall
-        trips, replaced = run_events([st for st in got["controller/status"] if st.run_id in ("", run_id)], t0)
-        metrics["deadman_trips"] = trips
-        if cause.startswith("replaced"):
-            replaced = replaced if replaced is not None else round(time.time() - t0, 1)
-        metrics["replaced_at_t_run_s"] = replaced
-        metrics["interrupted"] = interrupted
-        metrics["interrupt_cause"] = cause or None
-        metrics["run_id"] = run_id
-        metrics["pose_rate_hz"] = poses / wall
-        metrics.update(fault_figures(got, t0, watch.outages))
-        if trips:
-            print(
-                f"note: the controller's deadman zeroed the wheels {trips} time(s) (poses later than its "
-                "limit: a stalled camera, tracker or machine); see the controller's log",
-                file=sys.stderr,
-            )
-        config = {
-            **rs.to_dict(),
-            "live": {"robot": robot, "connect": connect, "simulated": simulated, "t0": t0, "run_id": run_id},
-        }
-        metrics.update(camera_figures(got["controller/status"], t0))
-        rate = metrics["steps"] / max(metrics["sim_time_s"], 1e-9)
-        if not interrupted and abs(rate - cfg.control_hz) > 0.1 * cfg.control_hz:
-            print(
-                f"note: the controller stepped at {rate:.1f} Hz, not the configured {cfg.control_hz:g} Hz "
-                f"(poses came at {metrics['pose_rate_hz']:.1f} Hz; with its estimator the controller steps "
-                "once per wheel state, without it once per pose)",
-                file=sys.stderr,
-            )
-        write_run_files(tmp, config, run, metrics, cfg.settle_s, default_title(cfg, live=True) if report else None)
-    return metrics
+    return run.run()
+
+
+def left_by(collector: Collector, t0: float) -> ControllerStatusMsg | None:
+    """The controller's newest status if it shows that the run is over (stopped, e-stopped or
+    finished by the controller), None while it runs (or no status since the start came)."""
+    with collector.lock:
+        statuses = collector.items["controller/status"][-3:]
+    st = statuses[-1] if statuses else None
+    if st is None or st.stamp < t0 + 0.3 or st.state in ("running", "deadman"):
+        return None
+    return st
 
 
 def replaced_by(collector: Collector, run_id: str, t0: float) -> str:
@@ -587,8 +771,6 @@ def run_live(a: argparse.Namespace, cfg: ExperimentConfig) -> int:
         )
     finally:
         session.close()
-    from wmr.cli import format_metrics
-
     if a.json:
         print(json.dumps(json_ready(metrics), indent=2))
     else:
