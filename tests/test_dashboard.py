@@ -20,8 +20,12 @@ import pytest
 import zenoh
 from conftest import free_port
 
-from dashboard.app import Dashboard, DashboardConfig, Ui, dashboard, gain_fields
+from dashboard.app import dashboard
+from dashboard.config import DashboardConfig
+from dashboard.service import Dashboard
 from dashboard.state import DashboardState, LoopStats, Ring, rate_hz, resample, sample_path, tidy, time_grid
+from dashboard.ui import Ui
+from dashboard.widgets import gain_fields
 from services.common.node import ZenohSettings, serve
 from wmr import keys
 from wmr.errors import ConfigError
@@ -186,7 +190,7 @@ def test_charts_share_one_time_axis() -> None:
 
 
 def test_an_interrupted_load_test_says_how_long_it_ran_and_errors_name_the_buttons() -> None:
-    from dashboard.app import for_the_page
+    from dashboard.page_text import for_the_page
     from dashboard.state import LoadTest
 
     load = LoadTest(trajectory="circle", controller="dob", payload_kg=0, disturbance="none", loops=2, duration_s=62.8)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from dashboard.app import gain_fields
+from dashboard.widgets import gain_fields
 from wmr.controllers import make_controller
 from wmr.errors import ConfigError
 from wmr.params import RobotParams

@@ -1,0 +1,110 @@
+"""The page: the widgets (:mod:`dashboard.widgets`), the scene (:mod:`dashboard.scene`) and the
+callbacks (:mod:`dashboard.callbacks`) on the shared viser server, redrawn from the state.
+
+:meth:`Ui.render` is a regular frame (the status, the charts and, at a lower rate, the scene),
+all inside ``server.atomic()``; :meth:`Ui.render_status` pushes only the boxes a user waits for,
+between frames. Both run on the dashboard's loop.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import TYPE_CHECKING, Any
+
+from dashboard.callbacks import Callbacks
+from dashboard.charts import scales
+from dashboard.page_text import health_text, load_text, status_text
+from dashboard.scene import Scene
+from dashboard.widgets import Widgets
+
+if TYPE_CHECKING:
+    from dashboard.service import Dashboard
+
+
+class Ui(Widgets):
+    """The page's widgets, its scene and when each is redrawn."""
+
+    def __init__(self, server: Any, dash: Dashboard) -> None:
+        self.server = server
+        self.dash = dash
+        self.state = dash.state
+        self.frame = 0
+        self.shown_window = float(dash.cfg.window_s)
+        self.next_scene = 0.0
+        self.scene_held_until = 0.0  #: no scene updates before this time (see :meth:`hold_scene`)
+        self.scene = Scene(server)
+        super().__init__(server, dash.tuning, float(dash.cfg.window_s))
+        self.callbacks = Callbacks(self)
+        self.callbacks.wire()
+
+    @property
+    def robot(self) -> Any:
+        """The robot's scene node."""
+        return self.scene.robot
+
+    @property
+    def drawn_path_version(self) -> int:
+        """The version of the run whose path the scene shows."""
+        return self.scene.drawn_path_version
+
+    def hold_scene(self) -> None:
+        """From any thread: send no scene update for ``scene_hold_s`` (see :mod:`dashboard.app`).
+
+        Called when a command button is pressed, so that the tabs have stopped rendering the
+        scene by the time the command's outcome is pushed (:meth:`render_status`).
+        """
+        self.scene_held_until = time.time() + self.dash.cfg.scene_hold_s
+
+    def render(self, now: float) -> None:
+        """A regular frame: the status, the charts and, when due, the scene."""
+        self.frame += 1
+        cfg = self.dash.cfg
+        window = float(self.window.value)
+        data = self.state.charts(now, window, cfg.chart_points)
+        with self.server.atomic():
+            self.status_html.content = status_text(self.state, now, self.frame)
+            for key, handle in self.charts.items():
+                if window != self.shown_window:
+                    handle.scales = scales(window)
+                handle.data = data[key]
+            self.shown_window = window
+            self.counter_html.content = (
+                f'<div id="wmr-frame" data-frame="{self.frame}" style="font-size:11px;color:#868e96">'
+                f"frame {self.frame}, {len(self.server.get_clients())} client(s), window {window:g} s</div>"
+            )
+            if self.frame % 3 == 0:
+                self.health_html.content = health_text(self.state, now, self.rejected())
+            self.render_load()
+            if now >= self.next_scene and now >= self.scene_held_until:
+                self.next_scene = max(self.next_scene + 1.0 / cfg.scene_hz, now)
+                self.scene.render(self.state, now, cfg.trail_s)
+
+    def render_status(self, now: float) -> None:
+        """Between frames, when something a user waits for happened (a command's reply, a
+        change of the controller's state, a service coming or going, a load-test phase):
+        the status, health and load-test boxes only, sent at once. GUI-only updates are
+        applied by the page as they arrive, without waiting for a 3D render."""
+        with self.server.atomic():
+            self.status_html.content = status_text(self.state, now, self.frame)
+            self.health_html.content = health_text(self.state, now, self.rejected())
+            self.render_load()
+        self.server.flush()
+
+    def render_load(self) -> None:
+        """The Load test tab: its box, its progress bar and which downloads are ready."""
+        load = self.state.load
+        self.load_html.content = load_text(load)
+        if load is None:
+            return
+        stats = load.stats
+        self.progress.value = 100.0 * (stats.progress if stats is not None else 0.0) if load.phase != "done" else 100.0
+        ready = load.phase == "done"
+        for btn, kind in ((self.dl_report, "report"), (self.dl_mcap, "mcap"), (self.dl_metrics, "metrics")):
+            btn.disabled = not (ready and kind in load.files)
+
+    def rejected(self) -> int:
+        """Messages the node refused as invalid, over all keys."""
+        return sum(self.dash.node.rejected.values())
+
+
+__all__ = ["Ui"]
