@@ -31,10 +31,10 @@ import logging
 import time
 from collections.abc import Callable
 
-from dashboard.config import DashboardConfig, add_config_args, config_from, port_taken
+from dashboard.config import SETTINGS, DashboardConfig, add_config_args, port_taken
 from dashboard.service import Dashboard
 from dashboard.ui import Ui
-from services.common.node import Node, add_zenoh_args, load_config_file, run_service, zenoh_settings_from_args
+from services.common.node import Node, add_zenoh_args, run_service, zenoh_settings_from_args
 from wmr.errors import ConfigError
 from wmr.tune import load_tuning
 
@@ -109,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     if not isinstance(logging.getLevelName(str(a.log_level).upper()), int):
         raise ConfigError(f"--log-level must be DEBUG, INFO, WARNING or ERROR, got {a.log_level!r}")
-    cfg = config_from(a, load_config_file(a.config))
+    cfg = DashboardConfig(**SETTINGS.resolve(a))
     load_tuning(cfg.tuned)  # a bad tuning file fails here, before the service starts
     if port_taken(cfg.host, cfg.port):
         raise ConfigError(f"port {cfg.port} on {cfg.host} is taken (another dashboard?); choose another with --port")

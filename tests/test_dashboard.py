@@ -491,11 +491,11 @@ def test_config_file_then_env_then_flags(tmp_path: Path) -> None:
     assert load(None, {"WMR_DASHBOARD_CONFIG": str(toml)}).port == 9005  # what --config defaults to
     for text, needle in [
         ("bogus = 1", "unknown key(s) 'bogus'"),
-        ("port = 8080.5", "port (config file) must be an integer"),
-        ("port = true", "port (config file) must be an integer"),
+        ("port = 8080.5", "port (config file) must be a whole number"),
+        ("port = true", "port (config file) must be a whole number"),
         ("port = 70000", "--port must be within 1..65535"),
         ('render_hz = "fast"', "render_hz (config file) must be a number"),
-        ("window = 1", "--window must be within 5..120"),
+        ("window = 1", "--window-s must be within 5..120"),
         ("runs_dir = 3", "runs_dir (config file) must be a non-empty string"),
         ("port = ", "config file"),
     ]:
@@ -533,3 +533,17 @@ def test_the_dashboard_serves_on_the_port_of_its_config_file(zenoh_router: str, 
         out, _ = proc.communicate(timeout=20)
     assert proc.returncode == 0, out  # a clean stop on SIGTERM
     assert "was taken" not in out, out  # the configured port itself, not viser's fallback
+
+
+def test_old_flag_spellings_still_work_and_are_hidden() -> None:
+    from dashboard.app import build_parser
+    from dashboard.config import config_from
+
+    p = build_parser()
+    old = config_from(p.parse_args(["--window", "30", "--scene-hold", "0.1"]), {}, {})
+    new = config_from(p.parse_args(["--window-s", "30", "--scene-hold-s", "0.1"]), {}, {})
+    assert old == new and (new.window_s, new.scene_hold_s) == (30.0, 0.1)
+    text = p.format_help()
+    assert "--window-s" in text and "--scene-hold-s" in text
+    assert "--window " not in text and "--scene-hold " not in text
+    assert config_from(None, {"dashboard": {"tuned": ""}}, {}).tuned is None  # empty: the laws' defaults
