@@ -4,7 +4,7 @@
 ring buffers of the last :data:`HISTORY_S` seconds, the newest of everything, the run being
 tracked (its trajectory rebuilt with :func:`wmr.trajectories.make_trajectory` so the path can be
 drawn), the services' liveliness, the replies to commands and the per-loop accounting of a load
-test. The viser layer (:mod:`dashboard.app`) only reads it, at a fixed rate.
+test. The viser layer (:mod:`dashboard.ui`) only reads it, at a fixed rate.
 
 Times are wall-clock seconds since the epoch (the messages' ``stamp``), like everywhere else.
 """
