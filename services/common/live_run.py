@@ -227,13 +227,6 @@ def alive_services(session: zenoh.Session, robot: str) -> set[str]:
     return out
 
 
-def ask(session: zenoh.Session, robot: str, suffix: str, req: Message) -> dict[str, Any]:
-    reply = query_sync(session, keys.key(robot, suffix), req, timeout=3.0)
-    if not reply.ok:
-        raise ConfigError(f"{keys.key(robot, suffix)} refused: {reply.error}")
-    return reply.detail
-
-
 def rows_from_wire(rs: Resolved, got: dict[str, list[Any]], t0: float) -> np.ndarray:
     """One row per controller step (a status that answered a pose), columns :data:`COLUMNS`."""
     r, b = rs.cfg.robot.r, rs.cfg.robot.b
