@@ -59,7 +59,7 @@ class PageEvents(RunEvents):
     def __init__(self, dash: Dashboard, load: LoadTest, period: float, req: LoadTestRequest, client: Any) -> None:
         self.dash, self.load, self.period, self.req, self.client = dash, load, period, req, client
 
-    def _on_loop(self, fn: Callable[[], None]) -> None:
+    def _on_loop(self, fn: Callable[[], object]) -> None:
         with contextlib.suppress(RuntimeError):  # the loop is closed: shutting down
             self.dash.node.loop.call_soon_threadsafe(fn)
 

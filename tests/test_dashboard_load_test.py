@@ -5,6 +5,7 @@ figures, and a Stop from another client ends it early with what was recorded kep
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 import time
 from pathlib import Path
@@ -57,7 +58,8 @@ async def test_a_load_test_is_the_live_run_and_a_stop_elsewhere_ends_it(
     )
     try:
         for name in ("simulator", "controller"):
-            await asyncio.to_thread(wait_until, lambda n=name: service_alive(zenoh_client, ROBOT, n), 30, name)
+            alive = functools.partial(service_alive, zenoh_client, ROBOT, name)
+            await asyncio.to_thread(wait_until, alive, 30, name)
         await wait_for(lambda: bool(got), 20, "dashboard serving")
         dash = got[0].dash
         await wait_for(lambda: dash.state.services.get("controller") and dash.state.simulated, 10, "liveliness")
@@ -80,7 +82,12 @@ async def test_a_load_test_is_the_live_run_and_a_stop_elsewhere_ends_it(
 
         # A Stop from another client ends the next one early; the files are written all the same.
         task2 = asyncio.ensure_future(dash.load_test(LoadTestRequest("circle", FAST_CIRCLE, "dob", {}, 0.0, "none", 3)))
-        await wait_for(lambda: dash.state.load is not load and dash.state.load.phase == "running", 15, "second run")
+
+        def second_running() -> bool:
+            now = dash.state.load
+            return now is not None and now is not load and now.phase == "running"
+
+        await wait_for(second_running, 15, "second run")
         await asyncio.sleep(1.5)
         reply = await asyncio.to_thread(
             query_sync, zenoh_client, keys.key(ROBOT, "controller/stop"), StopRequest(), timeout=3.0
