@@ -1,4 +1,5 @@
-"""The run machine's answers to ``controller/start``, ``stop``, ``estop``, ``clear`` and ``gains``.
+"""The run machine's answers to ``controller/start``, ``stop``, ``estop``, ``clear`` and
+``gains``, and what it does when the process starts (:func:`restore`) and stops (:func:`shutdown`).
 
 Each function changes a :class:`~services.controller.run_machine.RunMachine` and adds its
 :class:`~services.controller.outputs.Reply` (and any zero command) to the machine's outbox.
@@ -8,10 +9,11 @@ No zenoh here.
 from __future__ import annotations
 
 import logging
+import math
 from typing import TYPE_CHECKING
 
 from services.controller.outputs import Reply
-from services.controller.run import run_from_request, with_gains
+from services.controller.run import Run, run_from_request, with_gains
 from services.controller.state_file import ESTOP, IDLE, RUNNING
 from wmr.messages import CommandReply, SetGains, StartRequest, StopRequest
 
@@ -52,7 +54,7 @@ def start(m: RunMachine, req: StartRequest, t: float, mono: float) -> None:
     if replaced is not None:
         log.warning("%s replaced by %s", replaced.label(), run.label())
     m.fb.start_over(t)
-    m.t_prev_step = float("nan")
+    m.t_prev_step = math.nan
     m.state, m.reason, m.deadman_cause, m.running_since = RUNNING, "tracking", "", t
     m.begin_ramp("start")
     log.info("started %s, t0 = %.3f", run.label(), t)
@@ -117,4 +119,39 @@ def gains(m: RunMachine, req: SetGains, t: float) -> None:
     _reply(m, True, **m.persist(t, {"state": m.state, "changed": sorted(req.params), "controller": ctrl.params()}))
 
 
-__all__ = ["clear", "estop", "gains", "start", "stop"]
+# --- the process starts and stops ---------------------------------------------------------
+
+
+def restore(m: RunMachine, t: float) -> None:
+    """Take over the persisted state: an e-stop stays an e-stop, a run still in time resumes."""
+    found = m.store.restore(m.cfg.robot, m.tuning, m.cfg.resume, t)
+    if found == ESTOP:
+        m.state, m.reason = ESTOP, "emergency stop (persisted); send controller/clear"
+    elif isinstance(found, Run):
+        m.run = found
+        m.state, m.reason, m.running_since = RUNNING, "tracking", t
+        m.begin_ramp("restart")
+        m.t_prev_step = math.nan
+        log.info(
+            "controller: resuming %s with %s, t0 = %.3f (t_run = %.1f s)",
+            found.trajectory.name,
+            found.controller.name,
+            found.t0,
+            t - found.t0,
+        )
+
+
+def shutdown(m: RunMachine, t: float, mono: float) -> None:
+    """Leave the wheels at zero. The persisted run is kept but marked as cleanly stopped:
+    only a crash (no shutdown) is resumed by default, a clean stop needs --resume."""
+    was = m.state
+    if m.run is not None:
+        try:
+            m.store.mark_clean_stop()
+        except (OSError, ValueError) as exc:
+            log.warning("cannot mark the state file as cleanly stopped: %s", exc)
+    m.state, m.reason = IDLE, f"controller stopping (was {was})"
+    m.zero(t, mono, "stopped")
+
+
+__all__ = ["clear", "estop", "gains", "restore", "shutdown", "start", "stop"]

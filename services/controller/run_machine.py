@@ -18,10 +18,10 @@ import logging
 import math
 from dataclasses import dataclass, field
 
-from services.controller import commands
+from services.controller import commands, inputs
 from services.controller.config import DEADMAN_EKF_S, DEADMAN_POSE_S, ControllerConfig
 from services.controller.feedback import WHEEL_STATE_MAX_AGE_S, Feedback
-from services.controller.outputs import Action, Outbox, Reject, StepSoon
+from services.controller.outputs import Action, Outbox
 from services.controller.run import Run
 from services.controller.state_file import DEADMAN, ESTOP, IDLE, RUNNING, RunStore
 from wmr.controllers import clamp_wheels
@@ -148,11 +148,11 @@ class RunMachine:
         m = t if mono is None else mono
         match event:
             case PoseIn(pose):
-                self.on_pose(pose, t, m)
+                inputs.pose(self, pose, t, m)
             case WheelsIn(state):
-                self.on_wheels(state, t, m)
+                inputs.wheels(self, state, t, m)
             case StepDue():
-                self.on_step_due(t, m)
+                inputs.step_due(self, t, m)
             case Tick():
                 self.on_tick(t, m)
             case Start(req):
@@ -166,80 +166,12 @@ class RunMachine:
             case Gains(req):
                 commands.gains(self, req, t)
             case Restore():
-                self.restore(t)
+                commands.restore(self, t)
             case Shutdown():
-                self.shutdown(t, m)
+                commands.shutdown(self, t, m)
         return self.out.take()
 
     # --- inputs -----------------------------------------------------------------------------
-
-    def on_wheels(self, ws: WheelState, t: float, mono: float) -> None:
-        if self.fb.take_wheels(ws, mono) and self.fb.fused and not self.step_due:
-            # One step after whatever else waits on the loop: after a stall the queued wheel
-            # states and poses all go into the estimator first and one step follows, on the
-            # newest of them (a step on each stale one would send a burst of outdated commands).
-            self.step_due = True
-            self.out.add(StepSoon(0.0))
-
-    def on_step_due(self, t: float, mono: float) -> None:
-        """A step on the pose the estimator gives for now (the newest wheel state is in)."""
-        self.step_due = False
-        if self.run is None or self.state != RUNNING:
-            return
-        wait = self.last_step_mono + self.min_step_gap - mono
-        if wait > 0.0:  # a burst of wheel states: one step per control period, on the newest
-            self.step_due = True
-            self.out.add(StepSoon(wait))
-            return
-        if self.fb.pose_usable(t):  # else the deadman decides (tick)
-            self.step(t, self.fb.est.pose_at(t), t, t, mono)
-
-    def on_pose(self, p: PoseMsg, t: float, mono: float) -> None:
-        fb = self.fb
-        if not all(math.isfinite(v) for v in (p.stamp, p.x, p.y, p.theta)):
-            self.out.add(Reject("pose", "non-finite pose"))
-            return
-        if not fb.provenance_ok(p, t, mono):
-            return
-        if not fb.fused:  # no history to re-filter: only newer, reachable poses
-            if fb.newest_pose is not None and p.stamp <= fb.newest_pose.stamp:
-                self.out.add(Reject("pose", f"pose stamp {p.stamp} not newer than {fb.newest_pose.stamp}"))
-                return
-            if not fb.plausible(p, mono):
-                return
-        fb.note_sequence(p, mono)
-        if fb.fused:
-            self.on_pose_fused(p, t, mono)
-            return
-        prev_valid = fb.take_pose(p, t)
-        if self.run is None or self.state not in (RUNNING, DEADMAN):
-            return
-        if p.marker_lost:
-            self.enter_deadman("marker lost", t, mono, pose_stamp=p.stamp)
-            return
-        if t - p.stamp > self.deadman_s:
-            return  # too old to act on; the deadman timer sees that no fresh pose comes
-        if self.state == DEADMAN:
-            self.resume(t, p.stamp - max(prev_valid, self.running_since))
-        if mono - self.last_step_mono < self.min_step_gap:
-            return  # a burst of poses: at most one step per control period
-        self.step(p.stamp, Pose(p.x, p.y, p.theta), p.stamp, t, mono)
-
-    def on_pose_fused(self, p: PoseMsg, t: float, mono: float) -> None:
-        """A camera pose for the estimator; the steps come with the wheel states."""
-        verdict, prev_valid = self.fb.take_pose_fused(p, t)
-        if verdict == "invalid":
-            self.out.add(Reject("pose", "pose the estimator cannot use"))
-            return
-        if (
-            verdict not in ("lost", "early")
-            and self.run is not None
-            and self.state == DEADMAN
-            and self.deadman_cause in ("no pose", "marker lost")
-            and self.fb.pose_usable(t)
-            and self.fb.wheels_fresh(mono)
-        ):
-            self.resume(t, p.stamp - max(prev_valid, self.running_since))
 
     # --- control ----------------------------------------------------------------------------
 
@@ -393,36 +325,6 @@ class RunMachine:
     def persist(self, t: float, detail: dict[str, object]) -> dict[str, object]:
         """Save the state and run; ``detail`` with ``state_file`` (and ``warning`` if it failed)."""
         return self.store.save(self.state, self.run, t, detail)
-
-    def restore(self, t: float) -> None:
-        """Take over the persisted state: an e-stop stays an e-stop, a run still in time resumes."""
-        found = self.store.restore(self.cfg.robot, self.tuning, self.cfg.resume, t)
-        if found == ESTOP:
-            self.state, self.reason = ESTOP, "emergency stop (persisted); send controller/clear"
-        elif isinstance(found, Run):
-            self.run = found
-            self.state, self.reason, self.running_since = RUNNING, "tracking", t
-            self.begin_ramp("restart")
-            self.t_prev_step = math.nan
-            log.info(
-                "controller: resuming %s with %s, t0 = %.3f (t_run = %.1f s)",
-                found.trajectory.name,
-                found.controller.name,
-                found.t0,
-                t - found.t0,
-            )
-
-    def shutdown(self, t: float, mono: float) -> None:
-        """Leave the wheels at zero. The persisted run is kept but marked as cleanly stopped:
-        only a crash (no shutdown) is resumed by default, a clean stop needs --resume."""
-        was = self.state
-        if self.run is not None:
-            try:
-                self.store.mark_clean_stop()
-            except (OSError, ValueError) as exc:
-                log.warning("cannot mark the state file as cleanly stopped: %s", exc)
-        self.state, self.reason = IDLE, f"controller stopping (was {was})"
-        self.zero(t, mono, "stopped")
 
 
 __all__ = [
