@@ -130,8 +130,9 @@ class ControllerService:
         step = self._guard(lambda _: self.feed(StepDue()))
         try:
             loop = asyncio.get_running_loop()
-        except RuntimeError:  # no loop (a direct call): step now
-            step(None)
+        except RuntimeError:  # no loop (a direct call): step now, or never if it must wait
+            if delay_s <= 0.0:
+                step(None)
             return
         if delay_s > 0.0:
             loop.call_later(delay_s, step, None)
