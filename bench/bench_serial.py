@@ -2,7 +2,7 @@
 of pty, in the same run:
 
 - protocol: this process is the host (``services.motor_bridge.link.SerialLink``), an emulated
-  MCU process (``python -m services.motor_bridge.emulator``) the device;
+  MCU process (``python -m services.simulator.standalone_mcu``) the device;
   * PING -> PONG round trip (the link's own round trip, what ``bridge/health`` reports);
   * SET_SPEED -> the first FEEDBACK that acknowledges it (includes waiting for the MCU's
     100 Hz feedback slot, so it is 0..10 ms by design);
@@ -31,9 +31,9 @@ import numpy as np
 import serial
 
 from services.motor_bridge import fuzz
-from services.motor_bridge.emulator import McuConfig, McuEmulator
 from services.motor_bridge.link import SerialLink
 from wmr import protocol as p
+from wmr.mcu import McuConfig, McuEmulator
 
 N = int(os.environ.get("WMR_BENCH_SAMPLES", "3000"))
 FLOOD_S = 2.0
@@ -68,7 +68,7 @@ def wait_for(link: SerialLink, pred: object, timeout: float = 1.0) -> p.Frame | 
 
 def bench_protocol(folder: Path) -> dict[str, object]:
     link_path = folder / "mcu"
-    emu = subprocess.Popen([sys.executable, "-m", "services.motor_bridge.emulator", "--pty-link", str(link_path)],
+    emu = subprocess.Popen([sys.executable, "-m", "services.simulator.standalone_mcu", "--pty-link", str(link_path)],
                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)  # fmt: skip
     try:
         assert emu.stdout is not None

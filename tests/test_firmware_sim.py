@@ -163,7 +163,7 @@ def host(fw: Firmware) -> Iterator[Host]:
 
 
 def test_the_motor_model_is_the_emulators() -> None:
-    from services.motor_bridge.emulator import WheelModel
+    from wmr.mcu import WheelModel
 
     wm = WheelModel.default()
     assert simavr.motor_constants() == (wm.j, wm.torque_gain, wm.damping)

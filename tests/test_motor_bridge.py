@@ -17,10 +17,11 @@ import zenoh
 from conftest import Tap
 
 from services.common.client import query_sync
-from services.motor_bridge.emulator import McuConfig, McuEmulator, PtyPort
 from services.motor_bridge.link import SerialLink
+from services.simulator.serial_ports import PtyPort
 from wmr import keys
 from wmr import protocol as p
+from wmr.mcu import McuConfig, McuEmulator
 from wmr.messages import (
     BridgeHealth,
     ControllerStatusMsg,
@@ -109,12 +110,12 @@ def test_emulator_estop_clear_gains_ping_and_errors() -> None:
 
 
 class Emulator:
-    """``python -m services.motor_bridge.emulator`` as a process; ``link`` is its pty's symlink."""
+    """``python -m services.simulator.standalone_mcu`` as a process; ``link`` is its pty's symlink."""
 
     def __init__(self, folder: Path, *args: str) -> None:
         self.link = folder / f"mcu-{time.monotonic_ns()}"
         self.proc = subprocess.Popen(
-            [PY, "-m", "services.motor_bridge.emulator", "--pty-link", str(self.link), *args],
+            [PY, "-m", "services.simulator.standalone_mcu", "--pty-link", str(self.link), *args],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         )  # fmt: skip
         assert self.proc.stdout is not None

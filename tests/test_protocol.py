@@ -14,8 +14,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from services.motor_bridge import fuzz
-from services.motor_bridge.emulator import McuConfig, McuEmulator
 from wmr import protocol as p
+from wmr.mcu import McuConfig, McuEmulator
 
 ROOT = Path(__file__).resolve().parents[1]
 VECTORS = ROOT / "firmware" / "test" / "vectors.csv"

@@ -5,7 +5,7 @@ motors and the wheel-speed PI of ``wmr.model``) by as many physics steps as the 
 moved on. Around that loop:
 
 * ``--serial``: the wheels are driven as on the robot, by an emulated wheel microcontroller
-  (``services.motor_bridge.emulator``, the firmware's logic and PI) on a pseudo-terminal, run
+  (``wmr.mcu``, the firmware's logic and PI) on a pseudo-terminal, run
   inside this loop at the PI rate: its encoders count the wheel angles, its voltages drive the
   motors. ``wmr motor_bridge --port <pty>`` talks to it; ``--pty-link PATH`` makes a symlink to
   the pty there. ``--mcu-listen HOST:PORT`` serves the MCU's port on TCP instead, for a bridge
@@ -47,7 +47,7 @@ from typing import Any
 import numpy as np
 
 from services.common.node import Node, add_zenoh_args, load_config_file, run_service, zenoh_settings_from_args
-from services.motor_bridge.emulator import Encoders, McuConfig, McuEmulator, PtyPort, TcpPort, parse_address
+from services.simulator.serial_ports import PtyPort, TcpPort, parse_address
 from services.simulator.simavr import SimavrLink
 from wmr import keys
 from wmr.disturbances import (
@@ -58,6 +58,7 @@ from wmr.disturbances import (
     profile_from_dict,
 )
 from wmr.errors import ConfigError, require_finite, require_non_negative, require_positive
+from wmr.mcu import Encoders, McuConfig, McuEmulator
 from wmr.messages import (
     ARENA_M,
     PAYLOAD_MAX_KG,

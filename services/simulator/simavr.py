@@ -6,7 +6,7 @@ its motor pins and encoder pins wired to a model. Two ways to close the loop:
 
 * :meth:`SimavrMcu.start` with the default ``plant="motor"``: the harness is the plant, each wheel a
   DC motor with the constants of :mod:`wmr.params` (:func:`motor_constants`), as the Python
-  emulator's stand-alone wheels (``services.motor_bridge.emulator.WheelModel``). For the tests
+  emulator's stand-alone wheels (``wmr.mcu.WheelModel``). For the tests
   and the step response.
 * ``plant="stdio"``: the simulator keeps its own robot (motors, wheels, slip, disturbances) and
   only borrows the firmware: it writes the wheels' angle and speed to the harness (which turns
@@ -262,8 +262,8 @@ def emulator_step(setpoint: float, duration_s: float, gains: tuple[float, float]
         list[float], list[float]]:  # fmt: skip
     """The Python emulator's step response: ``McuEmulator`` on the wheel model of
     ``StandaloneMcu`` (the same loop, without the wall clock). (t, w of the right wheel)."""
-    from services.motor_bridge.emulator import Encoders, McuEmulator, WheelModel, default_config
     from wmr import protocol as p
+    from wmr.mcu import Encoders, McuEmulator, WheelModel, default_config
 
     kp, ki = gains
     mcu = McuEmulator(default_config(kp=kp, ki=ki, ticks_per_rev=ticks_per_rev))
@@ -276,11 +276,7 @@ def emulator_step(setpoint: float, duration_s: float, gains: tuple[float, float]
     for k in range(round(duration_s / period)):
         ts.append(k * period)
         ws.append(w[0])
-        for i in (0, 1):  # StandaloneMcu._catch_up: the wheels over one period, then the MCU
-            a = (wm.torque_gain * u[i] - wm.damping * w[i]) / wm.j
-            w_new = w[i] + a * period
-            phi[i] += 0.5 * (w[i] + w_new) * period
-            w[i] = w_new
+        wm.step(w, phi, u, period)  # as StandaloneMcu._catch_up: the wheels over one period, then the MCU
         u = mcu.control(*enc.ticks(phi[0], phi[1]))
         if k % 20 == 0:  # the host's commands keep the watchdog fed
             mcu.receive(p.encode(p.SetSpeed(setpoint, setpoint), 2 + k // 20))
