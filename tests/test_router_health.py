@@ -28,7 +28,7 @@ from conftest import free_port, service_alive, stop_process, wait_until, wmr_com
 
 from services.common.client import query_sync
 from services.common.node import ZenohSettings, zenoh_config
-from services.motor_bridge.emulator import TcpPort, parse_address
+from services.simulator.serial_ports import TcpPort, parse_address
 from services.simulator.service import SimulatorConfig
 from wmr import keys
 from wmr.errors import ConfigError

@@ -453,13 +453,14 @@ async def test_a_diverging_disturbance_is_refused_and_the_strongest_allowed_one_
 
 
 def test_plant_diverged_is_logged_at_most_once_a_second(caplog: pytest.LogCaptureFixture) -> None:
-    import services.simulator.service as svc
+    from services.simulator.plant import WallClockPlant
+    from wmr.disturbances import BUILTIN_PROFILES
 
-    sim = svc.Simulator.__new__(svc.Simulator)  # only what _diverged touches
+    sim = WallClockPlant.__new__(WallClockPlant)  # only what _diverged touches
     sim.diverged, sim._diverged_logged = 0, -math.inf
-    sim.profile = svc.BUILTIN_PROFILES["none"]
+    sim.profile = BUILTIN_PROFILES["none"]
     sim.state = initial_state(Pose(0.0, 0.0, 0.0))
-    sim._zero = lambda source: None  # type: ignore[method-assign]
+    sim.on_diverged = lambda: None
     caplog.set_level(logging.ERROR)
     t0 = time.monotonic()
     for _ in range(5000):

@@ -127,7 +127,12 @@ _D = SimulatorConfig()
 
 def _with_default(text: str, name: str) -> str:
     value = getattr(_D, name)
-    shown = "pi/2" if name == "theta0" else f"{value:g}" if isinstance(value, float) else str(value or "none")
+    if name == "theta0":
+        shown = "pi/2"
+    elif isinstance(value, float):
+        shown = f"{value:g}"
+    else:
+        shown = str(value) if value != "" else "none"
     return f"{text} (default {shown})"
 
 
@@ -144,8 +149,9 @@ SETTINGS = Settings(
         _s("pose_noise_rad", float, "std of the camera's heading noise, rad"),
         _s("pose_latency_s", float, "camera capture-to-publication delay, s", aliases=("pose_latency",)),
         _s("state_hz", float, "rate of wheels/state and sim/truth, Hz"),
-        _s("cmd_timeout_s", float, "zero the set-points after this long without a command, s",
-           aliases=("cmd_timeout",)),  # fmt: skip
+        _s(
+            "cmd_timeout_s", float, "zero the set-points after this long without a command, s", aliases=("cmd_timeout",)
+        ),
         _s("disturbance", str, f"one of {', '.join(BUILTIN_PROFILES)}, or a .toml/.json profile file", metavar="NAME"),
         _s("load_kg", float, "payload at start, kg (at G; the inner loop is tuned for it)"),
         _s("x0", float, "initial x of M, m"),
@@ -155,14 +161,25 @@ SETTINGS = Settings(
         _s("controller_service", str, "service whose liveliness token is watched", metavar="NAME"),
         _s("serial", bool, "drive the wheels through an emulated MCU on a pty, for wmr motor_bridge (default off)"),
         _s("pty_link", str, "with --serial: make a symlink to the pty at this path", metavar="PATH", empty=""),
-        _s("mcu_listen", str, "with --serial: serve the MCU's port on TCP at HOST:PORT instead of a pty "
-           "(the bridge opens socket://HOST:PORT)", metavar="HOST:PORT", empty=""),  # fmt: skip
+        _s(
+            "mcu_listen",
+            str,
+            "with --serial: serve the MCU's port on TCP at HOST:PORT instead of a pty "
+            "(the bridge opens socket://HOST:PORT)",
+            metavar="HOST:PORT",
+            empty="",
+        ),
         _s("mcu_baud", int, "with --serial: the emulated MCU's baud rate"),
         _s("mcu_ticks_per_rev", int, "with --serial: encoder counts per wheel revolution"),
         _s("mcu_feedback_hz", int, "with --serial: the MCU's feedback rate, Hz"),
-        _s("mcu", str, "with --serial: emulator (the firmware's logic in Python, default) or simavr (the Uno build "
-           "of firmware/wmr_dob_fw in simavr; its encoders follow these wheels, its PWM pins drive these motors; "
-           "the mcu_* settings are then the firmware's own)", choices=("emulator", "simavr")),  # fmt: skip
+        _s(
+            "mcu",
+            str,
+            "with --serial: emulator (the firmware's logic in Python, default) or simavr (the Uno build "
+            "of firmware/wmr_dob_fw in simavr; its encoders follow these wheels, its PWM pins drive these motors; "
+            "the mcu_* settings are then the firmware's own)",
+            choices=("emulator", "simavr"),
+        ),
         Setting("robot", RobotParams, "[robot] table: wmr.params.RobotParams"),
         Setting("motor", MotorParams, "[motor] table: wmr.params.MotorParams"),
         Setting("inner_loop", InnerLoopParams, "[inner_loop] table: wmr.params.InnerLoopParams"),
