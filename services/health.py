@@ -22,8 +22,8 @@ import time
 import zenoh
 
 from services.common.client import load_zenoh_file, zenoh_error_text
+from services.common.liveliness import alive_services
 from services.common.node import DEFAULT_ROUTER, ZENOH_CONFIG_ENV, ZenohSettings, zenoh_config
-from wmr import keys
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
 
@@ -84,21 +84,12 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     return a
 
 
-def alive_services(session: zenoh.Session, robot: str, timeout: float) -> set[str]:
-    """Names of the services whose ``alive/<service>`` token for ``robot`` is present."""
-    alive = set()
-    for reply in session.liveliness().get(keys.alive_key(robot, "*"), timeout=timeout):
-        if reply.ok is not None:
-            alive.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
-    return alive
-
-
 def main(argv: list[str] | None = None) -> int:
     a = parse(argv)
     where = ", ".join(a.endpoints)
     path = a.zenoh_config or os.environ.get(ZENOH_CONFIG_ENV)
     if path:
-        load_zenoh_file(path)  # a bad file: ConfigError, one line naming it, exit 2 (wmr.cli)
+        load_zenoh_file(path)  # a bad file: ConfigError, one line naming it, exit 2 (cli.main)
     cfg = zenoh_config(ZenohSettings(connect=a.endpoints, config_file=a.zenoh_config))
     cfg.insert_json5("connect/timeout_ms", json.dumps(max(1, round(a.timeout * 1000))))
     cfg.insert_json5("connect/exit_on_failure", json.dumps(True))
@@ -135,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":  # python -m services.health: as `wmr health`
-    from wmr.cli import main as wmr_main
+if __name__ == "__main__":  # python -m services.health, as `wmr health`
+    from services.common.entry import run_main
 
-    raise SystemExit(wmr_main(["health", *sys.argv[1:]]))
+    raise SystemExit(run_main("health", main))
