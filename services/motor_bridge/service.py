@@ -289,7 +289,7 @@ def build_parser() -> argparse.ArgumentParser:
             "  subscribes  wheels/cmd\n"
             "  publishes   wheels/state (MCU feedback, 100 Hz), bridge/health (2 Hz)\n"
             "  watches     alive/<controller-service> (zero command when it disappears)\n"
-            "  declares    alive/motor_bridge\n"
+            "  declares    alive/motor-bridge\n"
             "\n"
             "examples:\n"
             "  wmr motor-bridge --port /dev/ttyACM0 --baud 115200\n"

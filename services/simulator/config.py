@@ -159,7 +159,7 @@ SETTINGS = Settings(
         _s("theta0", float, "initial heading, rad"),
         _s("seed", int, "seed of the camera noise"),
         _s("controller_service", str, "service whose liveliness token is watched", metavar="NAME"),
-        _s("serial", bool, "drive the wheels through an emulated MCU on a pty, for wmr motor_bridge (default off)"),
+        _s("serial", bool, "drive the wheels through an emulated MCU on a pty, for wmr motor-bridge (default off)"),
         _s("pty_link", str, "with --serial: make a symlink to the pty at this path", metavar="PATH", empty=""),
         _s(
             "mcu_listen",

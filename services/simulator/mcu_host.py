@@ -6,7 +6,7 @@ Two MCUs can be hosted:
 * ``mcu = "emulator"``: :class:`wmr.mcu.McuEmulator` (the firmware's logic and PI in Python) on
   a pseudo-terminal (``--pty-link PATH`` makes a symlink to it), or on TCP with
   ``--mcu-listen HOST:PORT`` for a bridge in another container or machine
-  (``wmr motor_bridge --port socket://HOST:PORT``);
+  (``wmr motor-bridge --port socket://HOST:PORT``);
 * ``mcu = "simavr"``: the Uno build of firmware/wmr_dob_fw in simavr
   (:class:`services.simulator.simavr.SimavrLink`), which serves its UART on its own pty.
 
@@ -73,7 +73,7 @@ class McuHost:
                 path = self.port.open()
             except OSError as exc:
                 raise ConfigError(f"mcu_listen: cannot listen on {cfg.mcu_listen}: {exc.strerror or exc}") from None
-            log.info("emulated MCU on %s (TCP: wmr motor_bridge --port %s)", path, path)
+            log.info("emulated MCU on %s (TCP: wmr motor-bridge --port %s)", path, path)
             return
         self.port = PtyPort(cfg.pty_link or None, cfg.mcu_baud)
         path = self.port.open()

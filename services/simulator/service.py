@@ -10,7 +10,7 @@ The parts, each in its own module, without zenoh:
   ``--serial``), clamped to the robot's ``wheel_speed_limit`` and zeroed when no valid command
   came for ``cmd_timeout_s`` or the controller's liveliness token disappears;
 * :mod:`~services.simulator.mcu_host`: with ``--serial``, the emulated wheel MCU (or the
-  firmware in simavr) that drives the wheels instead, on a pty or TCP for ``wmr motor_bridge``;
+  firmware in simavr) that drives the wheels instead, on a pty or TCP for ``wmr motor-bridge``;
 * :mod:`~services.simulator.config`: :class:`SimulatorConfig` and its settings.
 
 This module is the shell around them: one asyncio task wakes every ~2 ms (:data:`TICK_S`) and
@@ -336,7 +336,7 @@ def build_parser() -> argparse.ArgumentParser:
         description=(
             "The simulated robot in real time: plant, motors and inner loop from wmr.model, a camera\n"
             "publishing the pose, wheel commands taken on wheels/cmd (or, with --serial, an emulated\n"
-            "wheel MCU for wmr motor_bridge).\n"
+            "wheel MCU for wmr motor-bridge).\n"
             "Settings come from --config FILE, then WMR_SIM_<FIELD> env variables, then the flags."
         ),
         epilog=(
@@ -348,7 +348,7 @@ def build_parser() -> argparse.ArgumentParser:
             "\n"
             "examples:\n"
             "  wmr simulator --connect tcp/127.0.0.1:7447 --disturbance realistic --pose-noise-m 0.002\n"
-            "  wmr simulator --serial --pty-link /tmp/wmr-mcu   # then: wmr motor_bridge --port /tmp/wmr-mcu\n"
+            "  wmr simulator --serial --pty-link /tmp/wmr-mcu   # then: wmr motor-bridge --port /tmp/wmr-mcu\n"
         ),
     )
     add_zenoh_args(p)
