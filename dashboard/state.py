@@ -37,7 +37,7 @@ from wmr.types import Pose
 HISTORY_S = 120.0  #: longest chart window, s
 RATE_SPAN = 10  #: poses used for the instantaneous pose rate
 PATH_SAMPLES = 400  #: points of the drawn reference path
-SERVICES = ("simulator", "vision", "controller", "motor_bridge")  #: shown even when absent
+SERVICES = ("simulator", "vision", "controller", "motor-bridge")  #: shown even when absent
 REF_TRACE_MAX = 4000  #: reference points kept to draw a path whose parameters are unknown
 
 

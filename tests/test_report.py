@@ -133,8 +133,8 @@ def test_robustness_map_writes_every_cell_with_a_run(tmp_path: Path, monkeypatch
     """Two groups x three controllers: a cell without runs stays blank, a diverged one says "–"."""
     from matplotlib.axes import Axes
 
-    from wmr.robustness import RobustnessMap
     from wmr.report import write_robustness
+    from wmr.robustness import RobustnessMap
 
     groups, controllers = ("circle", "eight"), ("dob", "nodob", "dob L1=20 L2=20")
     latencies, noises = (0.0, 0.05, 0.1), ((0.0, 0.0), (0.001, 0.005))

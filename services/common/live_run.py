@@ -62,7 +62,7 @@ if TYPE_CHECKING:
 LIVE_END_MARGIN_S = 1.0  #: s the controller's own end of a run comes after the script's stop
 OUTAGE_GRACE_S = 10.0  #: default: how long the controller or the bridge may be away before the run ends, s
 #: services without which the robot cannot be driven: the run ends when one stays away too long
-ESSENTIAL = ("controller", "motor_bridge")
+ESSENTIAL = ("controller", "motor-bridge")
 EXIT_FAULT = 3  #: exit code of a live run ended early: a service or the router gone, or another start replaced it
 EXIT_STRICT = 4  #: exit code under --strict when the run had outages, deadman time, reconnects or refusals
 
