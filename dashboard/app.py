@@ -35,6 +35,7 @@ from dashboard.config import SETTINGS, DashboardConfig, add_config_args, port_ta
 from dashboard.service import Dashboard
 from dashboard.ui import Ui
 from services.common.node import Node, add_zenoh_args, run_service, zenoh_settings_from_args
+from wmr import keys
 from wmr.errors import ConfigError
 from wmr.tune import load_tuning
 
@@ -96,6 +97,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="The web dashboard (viser): scene, charts, commands and load tests, over zenoh only.",
         epilog="settings come from --config FILE (TOML; keys are the flags without dashes, at the top level\n"
         "or in a [dashboard] table), then WMR_DASHBOARD_<KEY> environment variables, then the flags.\n\n"
+        + keys.epilog("dashboard")
+        + "\n"
         "example:\n  wmr dashboard --robot sim --connect tcp/127.0.0.1:7447 --port 8080\n"
         "then open http://127.0.0.1:8080 (use --host 0.0.0.0 to share it on the network)",
         formatter_class=argparse.RawDescriptionHelpFormatter,

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from wmr.conversions import pose_from_truth
 from wmr.messages import (
     BridgeHealth,
     CommandReply,
@@ -32,7 +33,6 @@ from wmr.messages import (
 from wmr.model import slip_disturbance, tracking_error
 from wmr.params import RobotParams
 from wmr.trajectories import Trajectory, Waypoints, make_trajectory
-from wmr.types import Pose
 
 HISTORY_S = 120.0  #: longest chart window, s
 RATE_SPAN = 10  #: poses used for the instantaneous pose rate
@@ -324,7 +324,7 @@ class DashboardState:
         run = self.run
         if run is not None and run.traj is not None and self._running():
             ref = run.traj.sample(tr.stamp - run.t0)
-            te1, te2, _, _ = tracking_error(Pose(tr.x, tr.y, tr.theta), ref)
+            te1, te2, _, _ = tracking_error(pose_from_truth(tr), ref)
             d1, d2 = slip_disturbance(te1, te2, tr.gamma_dot_right, tr.gamma_dot_left, tr.eta_dot, self.robot.b)
             self.d_true.append(tr.stamp, d1, d2)
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -125,3 +126,12 @@ def test_every_service_starts_within_its_rows(zenoh_router: str, zenoh_client: z
     finally:
         for p in procs.values():
             stop_process(p)
+def test_every_service_help_lists_its_keys_from_the_table() -> None:
+    for name in ("simulator", "controller", "motor-bridge", "vision", "camera-sim", "dashboard"):
+        out = subprocess.run(
+            [sys.executable, "-m", "cli", name, "--help"], capture_output=True, text=True, timeout=60
+        ).stdout
+        roles = keys.roles(name)
+        for verb, suffixes in roles.items():
+            if suffixes:
+                assert f"{verb:11s} {', '.join(suffixes)}" in out, (name, verb, out[-800:])

@@ -115,8 +115,10 @@ KEYS: tuple[KeySpec, ...] = (
             "unplug the emulated MCU's serial port for a while, then plug in a new one (simulator --serial)"),
     KeySpec("events", "pub", ("controller", "simulator"), (), "after each command it answers", m.CommandEvent,
             "the command, its request and whether it was accepted (for recordings and dashboards)"),
-    KeySpec("alive/<service>", "liveliness", EVERY_SERVICE, ("dashboard", "live-run", "status", "health", "up",
-            "camera-ab"), "while the process lives", None, "liveliness token; gone within ~1 s of a crash"),
+    KeySpec("alive/<service>", "liveliness", EVERY_SERVICE, ("simulator", "motor-bridge", "dashboard", "live-run",
+            "status", "health", "up", "camera-ab"), "while the process lives", None,
+            "liveliness token; gone within ~1 s of a crash (the simulator and the bridge zero the wheels when "
+            "the controller's goes)"),
 )  # fmt: skip
 
 
@@ -151,10 +153,12 @@ def check_role(service: str, suffix: str, role: str) -> None:
 
 
 def roles(service: str) -> dict[str, list[str]]:
-    """What the table gives ``service``: {"publishes", "subscribes", "answers", "sends"} -> suffixes."""
-    out: dict[str, list[str]] = {"publishes": [], "subscribes": [], "answers": [], "sends": []}
+    """What the table gives ``service``: {"publishes", "subscribes", "answers", "sends", "watches"} -> suffixes."""
+    out: dict[str, list[str]] = {"publishes": [], "subscribes": [], "answers": [], "sends": [], "watches": []}
     for k in KEYS:
         if k.kind == "liveliness":
+            if service in k.readers:
+                out["watches"].append(k.suffix)
             continue
         if service in k.writers:
             out["publishes" if k.kind == "pub" else "answers"].append(k.suffix)

@@ -30,8 +30,10 @@ import msgspec
 import numpy as np
 import zenoh
 
+from services.common import liveliness
 from services.common.client import open_client, query_sync
 from wmr import keys
+from wmr.conversions import pose_from_status, pose_from_truth, wheel_speeds_from_state
 from wmr.errors import ConfigError
 from wmr.experiment import default_title, json_ready, staged_dir, write_run_files
 from wmr.messages import (
@@ -137,14 +139,11 @@ class StackWatch:
     events: list[tuple[float, str, bool]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        def on_sample(sample: zenoh.Sample) -> None:  # zenoh thread
-            name = str(sample.key_expr).rsplit("/", 1)[-1]
+        def on_change(name: str, up: bool) -> None:  # zenoh thread
             with self.lock:
-                self.events.append((time.time(), name, sample.kind == zenoh.SampleKind.PUT))
+                self.events.append((time.time(), name, up))
 
-        self.sub = self.session.liveliness().declare_subscriber(
-            keys.alive_key(self.robot, "*"), on_sample, history=True
-        )
+        self.sub = liveliness.watch(self.session, self.robot, on_change)
 
     def poll(self, t0: float) -> list[str]:
         with self.lock:
@@ -219,14 +218,6 @@ def fault_lines(metrics: dict[str, Any]) -> list[str]:
     return out
 
 
-def alive_services(session: zenoh.Session, robot: str) -> set[str]:
-    out = set()
-    for reply in session.liveliness().get(keys.alive_key(robot, "*"), timeout=1.0):
-        if reply.ok is not None:
-            out.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
-    return out
-
-
 def rows_from_wire(rs: Resolved, got: dict[str, list[Any]], t0: float) -> np.ndarray:
     """One row per controller step (a status that answered a pose), columns :data:`COLUMNS`."""
     r, b = rs.cfg.robot.r, rs.cfg.robot.b
@@ -242,20 +233,20 @@ def rows_from_wire(rs: Resolved, got: dict[str, list[Any]], t0: float) -> np.nda
         # recordings from before it) the camera pose the step answered.
         if st.state != "running" or st.pose_stamp not in cmds or not (st.estimator or st.pose_stamp in poses):
             continue
-        pose = Pose(st.x, st.y, st.theta) if st.estimator else poses[st.pose_stamp]
+        pose = pose_from_status(st) if st.estimator else poses[st.pose_stamp]
         cmd = cmds[st.pose_stamp]
         t_run = st.pose_stamp - t0
         ref = rs.trajectory.sample(t_run)
         tr = _truth_at(truth, truth_t, st.pose_stamp)
         ws = _at(states, state_t, st.pose_stamp)
         if tr is not None:
-            true_pose = Pose(tr.x, tr.y, tr.theta)
+            true_pose = pose_from_truth(tr)
             gd_r, gd_l, eta = tr.gamma_dot_right, tr.gamma_dot_left, tr.eta_dot
             w_r, w_l, payload = tr.right, tr.left, tr.payload_kg
         else:  # hardware: no ground truth, the measured pose stands in for it
             true_pose = Pose(pose.x, pose.y, pose.theta)
             gd_r = gd_l = eta = 0.0
-            w_r, w_l = (ws.right, ws.left) if ws else (0.0, 0.0)
+            w_r, w_l = wheel_speeds_from_state(ws) if ws else (0.0, 0.0)
             payload = rs.cfg.load_kg
         te1, te2, _, _ = tracking_error(true_pose, ref)
         d1, d2 = slip_disturbance(te1, te2, gd_r, gd_l, eta, b)
@@ -327,7 +318,7 @@ def _at(items: list[Any], stamps: list[float], t: float) -> Any:
 
 def check_stack(session: zenoh.Session, robot: str, connect: str) -> bool:
     """Raise ConfigError unless a controller is alive; True when a simulator is too."""
-    alive = alive_services(session, robot)
+    alive = liveliness.alive_services(session, robot)
     if "controller" not in alive:
         raise ConfigError(
             f"no controller alive for robot {robot!r} at {connect} (alive: {sorted(alive) or 'none'}); "

@@ -16,9 +16,9 @@ from collections import deque
 from typing import Any
 
 from wmr.controllers import clamp_wheels
+from wmr.conversions import pose_from_msg, wheel_speeds_from_state
 from wmr.estimator import make_estimator
 from wmr.messages import PoseMsg, WheelState
-from wmr.types import Pose
 
 log = logging.getLogger("wmr.controller")
 
@@ -87,7 +87,7 @@ class Feedback:
         self.wheels_arrival = mono
         if not all(math.isfinite(v) for v in (ws.stamp, ws.right, ws.left)):
             return False
-        self.est.wheels(ws.stamp, ws.right, ws.left)
+        self.est.wheels(ws.stamp, *wheel_speeds_from_state(ws))
         return True
 
     def wheels_fresh(self, mono: float) -> bool:
@@ -168,7 +168,7 @@ class Feedback:
         age = t - p.stamp
         prev_valid = self.newest_valid_stamp
         if not p.marker_lost:
-            self.est.camera(p.stamp, Pose(p.x, p.y, p.theta), t)
+            self.est.camera(p.stamp, pose_from_msg(p), t)
             self.latencies.append(age)
         if not p.marker_lost and age <= self.deadman_s:
             self.newest_valid_stamp = p.stamp
@@ -185,7 +185,7 @@ class Feedback:
             return "lost", prev_valid  # the estimator carries on with the wheels; the deadman watches the time
         if p.stamp < self.accept_from:
             return "early", prev_valid  # the robot may have been put elsewhere since
-        verdict = self.est.camera(p.stamp, Pose(p.x, p.y, p.theta), t)
+        verdict = self.est.camera(p.stamp, pose_from_msg(p), t)
         if verdict == "invalid":
             return verdict, prev_valid
         self.latencies.append(t - p.stamp)

@@ -11,8 +11,8 @@ from typing import TYPE_CHECKING
 
 from services.controller.outputs import Reject, StepSoon
 from services.controller.state_file import DEADMAN, RUNNING
+from wmr.conversions import pose_from_msg
 from wmr.messages import PoseMsg, WheelState
-from wmr.types import Pose
 
 if TYPE_CHECKING:
     from services.controller.run_machine import RunMachine
@@ -70,7 +70,7 @@ def pose(m: RunMachine, p: PoseMsg, t: float, mono: float) -> None:
         m.resume(t, p.stamp - max(prev_valid, m.running_since))
     if mono - m.last_step_mono < m.min_step_gap:
         return  # a burst of poses: at most one step per control period
-    m.step(p.stamp, Pose(p.x, p.y, p.theta), p.stamp, t, mono)
+    m.step(p.stamp, pose_from_msg(p), p.stamp, t, mono)
 
 
 def pose_fused(m: RunMachine, p: PoseMsg, t: float, mono: float) -> None:

@@ -13,8 +13,9 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from wmr.messages import CommandReply, ControllerStatusMsg, Message, Reference, WheelCommandMsg
-from wmr.types import Pose, RefSample
+from wmr.conversions import finite, ref_to_msg, wheel_command_to_msg
+from wmr.messages import CommandReply, ControllerStatusMsg, Message
+from wmr.types import Pose, RefSample, WheelCommand
 
 #: command reasons that carry the law's output; every other reason is a zero command
 MOVING = ("track", "ramp")
@@ -45,11 +46,6 @@ class StepSoon:
 Action = Publish | Reply | Reject | StepSoon
 
 
-def finite(x: float) -> float:
-    """``x`` if finite, else 0 (the wire carries no NaN)."""
-    return x if math.isfinite(x) else 0.0
-
-
 class Outbox:
     """Collects one event's actions. ``min_gap_s``: repeats of the same zero command are sent
     at most once per this (a change of reason goes out at once)."""
@@ -73,8 +69,8 @@ class Outbox:
             if reason == last_reason and mono - last_t < self.min_gap_s:
                 return
         self.last_cmd = (mono, reason)
-        msg = WheelCommandMsg(
-            stamp=t, seq=self.seq["cmd"], right=finite(right), left=finite(left), pose_stamp=pose_stamp, reason=reason
+        msg = wheel_command_to_msg(
+            WheelCommand(right, left), stamp=t, seq=self.seq["cmd"], pose_stamp=pose_stamp, reason=reason
         )
         self.seq["cmd"] += 1
         self.add(Publish("wheels/cmd", msg))
@@ -88,18 +84,7 @@ class Outbox:
         self.seq["status"] += 1
 
     def reference(self, t: float, t_run: float, ref: RefSample, trajectory: str) -> None:
-        msg = Reference(
-            stamp=t,
-            t_run=finite(t_run),
-            x=finite(ref.x),
-            y=finite(ref.y),
-            vx=finite(ref.vx),
-            vy=finite(ref.vy),
-            ax=finite(ref.ax),
-            ay=finite(ref.ay),
-            trajectory=trajectory,
-        )
-        self.add(Publish("reference", msg))
+        self.add(Publish("reference", ref_to_msg(ref._replace(t=t_run), stamp=t, trajectory=trajectory)))
 
 
 __all__ = ["MOVING", "Action", "Outbox", "Publish", "Reject", "Reply", "StepSoon", "finite"]

@@ -51,6 +51,7 @@ from services.controller.run_machine import (
     WheelsIn,
 )
 from services.controller.state_file import RunStore, read_state, write_state
+from wmr import keys
 from wmr.controllers import CONTROLLERS
 from wmr.errors import ConfigError
 from wmr.messages import CommandReply, Empty, PoseMsg, SetGains, StartRequest, StopRequest, WheelState
@@ -194,9 +195,7 @@ EPILOG = f"""\
 settings come from --config FILE (TOML; top-level keys or a [controller] table), then
 environment variables {SETTINGS.env_prefix}<KEY> (e.g. {SETTINGS.env_prefix}DEADMAN_S=0.3), then the flags.
 
-keys: subscribes wmr/<robot>/pose and wheels/state; publishes wheels/cmd, controller/status and
-reference; answers controller/start, stop, estop, clear and gains (see `wmr keys`).
-
+{keys.epilog("controller")}
 controllers: {", ".join(CONTROLLERS)}; trajectories: {", ".join(TRAJECTORIES)}.
 
 example:

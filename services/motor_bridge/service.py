@@ -285,11 +285,9 @@ def build_parser() -> argparse.ArgumentParser:
             "Settings come from --config FILE, then WMR_BRIDGE_<FIELD> env variables, then the flags."
         ),
         epilog=(
-            "keys (below wmr/<robot>/):\n"
-            "  subscribes  wheels/cmd\n"
-            "  publishes   wheels/state (MCU feedback, 100 Hz), bridge/health (2 Hz)\n"
-            "  watches     alive/<controller-service> (zero command when it disappears)\n"
-            "  declares    alive/motor-bridge\n"
+            keys.epilog("motor-bridge")
+            + "  (wheels/state at the MCU's feedback rate, 100 Hz; bridge/health at 2 Hz; zero command when\n"
+            "  the controller's alive token goes)\n"
             "\n"
             "examples:\n"
             "  wmr motor-bridge --port /dev/ttyACM0 --baud 115200\n"

@@ -15,8 +15,10 @@ from collections import deque
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
+from wmr.conversions import pose_to_msg
 from wmr.messages import PoseMsg
 from wmr.model import PlantState
+from wmr.types import Pose
 
 if TYPE_CHECKING:
     from services.simulator.config import SimulatorConfig
@@ -58,8 +60,8 @@ class CameraModel:
         ny = rng.gauss(0.0, self.noise_m) if self.noise_m else 0.0
         nth = rng.gauss(0.0, self.noise_rad) if self.noise_rad else 0.0
         self.seq += 1
-        pose = PoseMsg(
-            stamp=stamp, seq=self.seq, x=s.x + nx, y=s.y + ny, theta=wrap_angle(s.theta + nth), source="sim-camera"
+        pose = pose_to_msg(
+            Pose(s.x + nx, s.y + ny, wrap_angle(s.theta + nth)), stamp=stamp, seq=self.seq, source="sim-camera"
         )
         self.pending.append((captured_at + self.latency_s, pose))
         self.frames += 1

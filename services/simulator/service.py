@@ -340,11 +340,9 @@ def build_parser() -> argparse.ArgumentParser:
             "Settings come from --config FILE, then WMR_SIM_<FIELD> env variables, then the flags."
         ),
         epilog=(
-            "keys (below wmr/<robot>/):\n"
-            "  publishes   pose, wheels/state (not with --serial), sim/truth\n"
-            "  subscribes  wheels/cmd (not with --serial)\n"
-            "  answers     sim/reset, sim/payload, sim/disturbance, sim/unplug\n"
-            "  watches     alive/<controller-service> (set-points to zero when it disappears)\n"
+            keys.epilog("simulator")
+            + "  (wheels/cmd and wheels/state not with --serial; pose only with --pose-hz > 0; set-points to\n"
+            "  zero when the controller's alive token goes)\n"
             "\n"
             "examples:\n"
             "  wmr simulator --connect tcp/127.0.0.1:7447 --disturbance realistic --pose-noise-m 0.002\n"

@@ -43,11 +43,14 @@ from services.vision.frame_sources import Frame, kind_of, open_source
 from services.vision.frame_wire import FrameError, decode_frame
 from services.vision.tracking import CsvOut, Tracking
 from wmr import keys
+from wmr.conversions import pose_to_msg
 from wmr.errors import ConfigError
 from wmr.messages import CameraStats, PoseMsg, decode, encode
 from wmr.sensing import CameraSpread, PoseSpread
+from wmr.types import Pose
 from wmr.vision.tracker import MarkerTracker, Measurement, TrackerConfig
 
+LOST = Pose(math.nan, math.nan, math.nan)  #: what a frame whose figures are not finite publishes
 log = logging.getLogger("wmr.vision")
 STATS_EVERY_S = 10.0  #: how often the log line comes
 CAMERA_STATS_EVERY_S = 2.0  #: how often vision/stats is published
@@ -184,14 +187,12 @@ class Service:
     def publish(self, m: Measurement) -> None:
         self.seq += 1
         ok = all(math.isfinite(v) for v in (m.x, m.y, m.theta, m.quality)) and m.stamp >= 0
-        pose = PoseMsg(
+        pose = pose_to_msg(
+            Pose(m.x, m.y, m.theta) if ok else LOST,  # a pose that is not finite goes as lost, at 0
             stamp=m.stamp if math.isfinite(m.stamp) and m.stamp >= 0 else 0.0,
             seq=self.seq,
-            x=m.x if ok else 0.0,
-            y=m.y if ok else 0.0,
-            theta=m.theta if ok else 0.0,
-            marker_lost=m.lost or not ok,
             quality=min(max(m.quality, 0.0), 1.0) if ok else 0.0,
+            marker_lost=m.lost,
             source="vision",
         )
         data = encode(pose)
