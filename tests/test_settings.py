@@ -81,6 +81,8 @@ def test_checks_choices_and_empty_values_name_where_the_value_came_from() -> Non
 
 def test_old_spellings_work_as_keys_and_flags_but_not_in_help() -> None:
     assert SETTINGS.values(parse("--timeout", "3"), {}, {}) == {"timeout_s": 3.0}
+    assert SETTINGS.values(None, {}, {"WMR_DEMO_TIMEOUT": "2"}) == {"timeout_s": 2.0}
+    assert SETTINGS.values(None, {}, {"WMR_DEMO_TIMEOUT": "2", "WMR_DEMO_TIMEOUT_S": "5"}) == {"timeout_s": 5.0}
     assert SETTINGS.values(None, {"timeout": 3, "timeout_s": 4}, {}) == {"timeout_s": 4.0}
     p = argparse.ArgumentParser()
     SETTINGS.add_to(p)

@@ -15,8 +15,8 @@ The rules, the same for every service:
 
 - A setting's name is its key in the file and, with dashes, its flag (``cmd_timeout_s`` is
   ``--cmd-timeout-s``); its environment variable is the prefix plus the name in capitals
-  (``WMR_BRIDGE_CMD_TIMEOUT_S``). Old spellings listed in ``aliases`` still work as keys and as
-  flags, and are left out of ``--help``.
+  (``WMR_BRIDGE_CMD_TIMEOUT_S``). Old spellings listed in ``aliases`` still work as keys, flags
+  and environment variables (the current name wins), and are left out of ``--help``.
 - The file is ``--config FILE`` (or ``<prefix>CONFIG``). Its keys are read from its
   ``[section]`` table if it has one, else from the top level; a key may be written with dashes
   or underscores. An unknown key is an error that lists the known ones.
@@ -73,7 +73,7 @@ class Setting:
     kind: Any
     help: str
     field: str = ""  #: the config dataclass's field (default: the name)
-    aliases: tuple[str, ...] = ()  #: old names, still accepted as keys and flags, hidden from --help
+    aliases: tuple[str, ...] = ()  #: old names, still accepted as keys, flags and env variables, hidden from --help
     choices: tuple[str, ...] = ()  #: allowed values of a str setting
     empty: Any = ...  #: what an empty string means (e.g. None: "no file"); ... = an error
     check: Callable[[str, Any], Any] | None = None  #: (name, value) -> value, raising ConfigError
@@ -233,9 +233,10 @@ class Settings:
                 if key in table:
                     out[s.dest] = s.coerce(table[key], "config file")
             if not s.is_table:
-                raw = env.get(self.env_name(s), "")
-                if raw.strip():
-                    out[s.dest] = s.coerce(raw, f"env {self.env_name(s)}")
+                for var in (*(self.env_prefix + a.upper() for a in reversed(s.aliases)), self.env_name(s)):
+                    raw = env.get(var, "")
+                    if raw.strip():  # the current name wins over an old one
+                        out[s.dest] = s.coerce(raw, f"env {var}")
                 given = getattr(args, s.dest, None) if args is not None else None
                 if given is not None:
                     out[s.dest] = s.coerce(given, f"flag {s.flag}")
