@@ -27,9 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
+from wmr.config import ExperimentConfig
 from wmr.controllers.dob import DobLaw, DobParams
 from wmr.estimator import SlipEkf
-from wmr.sim import ExperimentConfig, simulate
+from wmr.sim import simulate
 from wmr.types import Pose, RefSample
 
 

@@ -128,7 +128,7 @@ def run_ab(
 ) -> dict[str, Any]:
     """Both runs; returns their metrics and the ratio vision / perfect of the steady RMS error."""
     from services.common.live_run import run_live
-    from wmr.sim import ExperimentConfig, initial_pose, resolve
+    from wmr.config import ExperimentConfig, initial_pose, resolve
 
     work = Path(workdir or tempfile.mkdtemp(prefix="wmr-ab-"))
     work.mkdir(parents=True, exist_ok=True)

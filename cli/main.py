@@ -166,7 +166,7 @@ def config_from_args(a: argparse.Namespace, defaults: dict[str, Any] | None = No
     ``defaults``: the parser's default per dest (``parser.parse_args([])``-style), to tell a
     given flag from an untouched one.
     """
-    from wmr.sim import ExperimentConfig
+    from wmr.config import ExperimentConfig
 
     values: dict[str, Any] = {}
     config = getattr(a, "config", None)
@@ -192,8 +192,8 @@ def config_from_args(a: argparse.Namespace, defaults: dict[str, Any] | None = No
 
 
 def cmd_experiment(a: argparse.Namespace) -> int:
+    from wmr.config import resolve
     from wmr.experiment import json_ready, run_experiment
-    from wmr.sim import resolve
 
     _sigterm_as_interrupt()  # `kill`, `timeout` and `docker stop` end a run the way Ctrl-C does
     if a.live:
@@ -342,7 +342,7 @@ def cmd_bound(a: argparse.Namespace) -> int:
     import numpy as np
 
     from wmr.bound import intervals, replay, solve
-    from wmr.sim import ExperimentConfig, resolve
+    from wmr.config import ExperimentConfig, resolve
 
     if not (0.0 <= a.start < a.to and a.to < float("inf")):
         raise ConfigError(f"--from-s and --to-s must satisfy 0 <= from < to, got --from-s {a.start:g} --to-s {a.to:g}")

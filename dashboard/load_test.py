@@ -23,9 +23,9 @@ from typing import TYPE_CHECKING, Any
 
 from dashboard.state import LoadTest
 from services.common.live_run import LiveRun, RunEvents
+from wmr.config import ExperimentConfig, Resolved, resolve
 from wmr.errors import ConfigError
 from wmr.messages import CommandReply, ControllerStatusMsg
-from wmr.sim import ExperimentConfig, Resolved, resolve
 from wmr.trajectories import Waypoints, make_trajectory
 
 if TYPE_CHECKING:

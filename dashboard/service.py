@@ -27,6 +27,7 @@ from dashboard.state import DashboardState
 from services.common.client import query
 from services.common.node import Node
 from wmr import keys
+from wmr.config import initial_pose
 from wmr.disturbances import load_profile
 from wmr.errors import ConfigError
 from wmr.messages import (
@@ -48,7 +49,6 @@ from wmr.messages import (
     WheelState,
 )
 from wmr.params import RobotParams
-from wmr.sim import initial_pose
 from wmr.trajectories import make_trajectory
 from wmr.tune import load_tuning
 

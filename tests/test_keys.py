@@ -126,6 +126,8 @@ def test_every_service_starts_within_its_rows(zenoh_router: str, zenoh_client: z
     finally:
         for p in procs.values():
             stop_process(p)
+
+
 def test_every_service_help_lists_its_keys_from_the_table() -> None:
     for name in ("simulator", "controller", "motor-bridge", "vision", "camera-sim", "dashboard"):
         out = subprocess.run(

@@ -8,9 +8,9 @@ from pathlib import Path
 from typing import Any
 
 from services.common.live_run import LIVE_END_MARGIN_S, LiveRun, RunEvents
+from wmr.config import ExperimentConfig, resolve
 from wmr.experiment import default_title
 from wmr.messages import Message, ResetPose, SetDisturbance, SetPayload
-from wmr.sim import ExperimentConfig, resolve
 
 
 class Asked(LiveRun):

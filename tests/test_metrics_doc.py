@@ -5,8 +5,9 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+from wmr.config import ExperimentConfig
 from wmr.metrics import compute_metrics
-from wmr.sim import ExperimentConfig, simulate
+from wmr.sim import simulate
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "model.md"
 

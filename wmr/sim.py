@@ -16,8 +16,6 @@ from typing import Any
 
 import numpy as np
 
-# ExperimentConfig, Resolved, resolve and initial_pose live in wmr.config; they are re-exported
-# here because services/, dashboard/, bench/ and wmr/cli.py still import them from wmr.sim.
 from wmr.config import ExperimentConfig, Resolved, initial_pose, resolve
 from wmr.estimator import make_estimator
 from wmr.model import (
@@ -34,7 +32,7 @@ from wmr.model import (
 from wmr.sensing import camera_frames, encoder_speeds
 from wmr.types import Pose, WheelCommand
 
-__all__ = ["COLUMNS", "ExperimentConfig", "Resolved", "RunResult", "initial_pose", "resolve", "simulate"]
+__all__ = ["COLUMNS", "RunResult", "simulate"]
 
 #: Columns of :attr:`RunResult.columns`, in order: one row per control step, SI units.
 COLUMNS = (

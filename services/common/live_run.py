@@ -33,6 +33,7 @@ import zenoh
 from services.common import liveliness
 from services.common.client import open_client, query_sync
 from wmr import keys
+from wmr.config import ExperimentConfig, Resolved, initial_pose, resolve
 from wmr.conversions import pose_from_status, pose_from_truth, wheel_speeds_from_state
 from wmr.errors import ConfigError
 from wmr.experiment import default_title, json_ready, staged_dir, write_run_files
@@ -55,7 +56,7 @@ from wmr.messages import (
 )
 from wmr.metrics import compute_metrics, format_metrics
 from wmr.model import h_matrix, slip_disturbance, tracking_error
-from wmr.sim import COLUMNS, ExperimentConfig, Resolved, RunResult, initial_pose, resolve
+from wmr.sim import COLUMNS, RunResult
 from wmr.types import Pose
 
 if TYPE_CHECKING:
