@@ -28,7 +28,8 @@ from pathlib import Path
 import zenoh
 
 from services.common.client import open_client
-from services.common.live_run import alive_services, live_run
+from services.common.live_run import live_run
+from services.common.liveliness import alive_services
 from services.common.node import ZenohSettings, zenoh_config
 from wmr.config import ExperimentConfig, resolve
 
