@@ -127,7 +127,7 @@ def run_ab(
     order: tuple[str, ...] = ("perfect", "vision"),
 ) -> dict[str, Any]:
     """Both runs; returns their metrics and the ratio vision / perfect of the steady RMS error."""
-    from services.common.live_run import run_live
+    from cli.live import run_live
     from wmr.config import ExperimentConfig, initial_pose, resolve
 
     work = Path(workdir or tempfile.mkdtemp(prefix="wmr-ab-"))

@@ -55,6 +55,11 @@ def _key_values(items: Sequence[str] | None, flag: str) -> dict[str, Any]:
     return out
 
 
+def _seconds(p: Any, flag: str, old: str, dest: str, default: float, text: str) -> None:
+    """A flag of seconds named with its unit (``flag``), its old spelling ``old`` hidden."""
+    add_flag(p, flag, old, dest=dest, type=float, metavar="S", default=default, help=text)
+
+
 def add_experiment_args(p: argparse.ArgumentParser) -> None:
     """The flags that define one run (shared by offline and, later, live experiments)."""
     from wmr.controllers import CONTROLLERS
@@ -78,16 +83,7 @@ def add_experiment_args(p: argparse.ArgumentParser) -> None:
         help=f"one of {', '.join(BUILTIN_PROFILES)}, or a .toml/.json profile file (default none)",
     )
     p.add_argument("--load-kg", type=float, default=0.0, help="payload on the platform from the start, kg (default 0)")
-    add_flag(
-        p,
-        "--duration-s",
-        "--duration",
-        dest="duration",
-        type=float,
-        metavar="S",
-        default=120.0,
-        help="simulated time, s (default 120)",
-    )
+    _seconds(p, "--duration-s", "--duration", "duration", 120.0, "simulated time, s (default 120)")
     p.add_argument(
         "--control-hz",
         type=float,
@@ -97,39 +93,16 @@ def add_experiment_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--physics-hz", type=float, default=1000.0, help="plant integration rate, Hz (default 1000)")
     p.add_argument("--seed", type=int, default=0, help="seed of the pose noise (default 0)")
-    add_flag(
-        p,
-        "--settle-s",
-        "--settle",
-        dest="settle",
-        type=float,
-        metavar="S",
-        default=60.0,
-        help="steady-state metrics from this time on, s (default 60)",
-    )
+    _seconds(p, "--settle-s", "--settle", "settle", 60.0, "steady-state metrics from this time on, s (default 60)")
     p.add_argument("--pose-noise-m", type=float, default=0.0, help="std of measured position noise, m (default 0)")
     p.add_argument("--pose-noise-rad", type=float, default=0.0, help="std of measured heading noise, rad (default 0)")
-    add_flag(
-        p,
-        "--pose-latency-s",
-        "--pose-latency",
-        dest="pose_latency",
-        type=float,
-        metavar="S",
-        default=0.0,
-        help="camera capture-to-arrival latency, s (default 0)",
+    _seconds(
+        p, "--pose-latency-s", "--pose-latency", "pose_latency", 0.0, "camera capture-to-arrival latency, s (default 0)"
     )
     cam = p.add_argument_group("camera and estimator")
     cam.add_argument("--camera-hz", type=float, default=None, help="camera frame rate, Hz (default --control-hz)")
-    add_flag(
-        cam,
-        "--pose-jitter-s",
-        "--pose-jitter",
-        dest="pose_jitter",
-        type=float,
-        metavar="S",
-        default=0.0,
-        help="std of a random extra camera delay, s (default 0)",
+    _seconds(
+        cam, "--pose-jitter-s", "--pose-jitter", "pose_jitter", 0.0, "std of a random extra camera delay, s (default 0)"
     )
     cam.add_argument("--pose-dropout", type=float, default=0.0, help="fraction of camera frames lost (default 0)")
     cam.add_argument(
@@ -197,7 +170,7 @@ def cmd_experiment(a: argparse.Namespace) -> int:
 
     _sigterm_as_interrupt()  # `kill`, `timeout` and `docker stop` end a run the way Ctrl-C does
     if a.live:
-        from services.common.live_run import run_live
+        from cli.live import run_live
 
         return run_live(a, config_from_args(a, a.flag_defaults))
     rs = resolve(config_from_args(a, a.flag_defaults))
@@ -236,7 +209,7 @@ def cmd_campaign_run(a: argparse.Namespace) -> int:
     kw: dict[str, Any] = {"force": a.force, "progress": not a.quiet, "report": not a.no_report, "mode": mode}
     try:
         if a.live:
-            from services.common.live_run import LiveRunner
+            from cli.live import LiveRunner
 
             with LiveRunner(a.connect, a.robot, quiet=a.quiet) as runner:
                 rows = run_campaign(campaign, out, runner=runner, **kw)
@@ -530,26 +503,10 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     tu.add_argument("--camera-hz", type=float, default=30.0, help="camera frame rate, Hz (default 30)")
-    add_flag(
-        tu,
-        "--pose-latency-s",
-        "--pose-latency",
-        dest="pose_latency",
-        type=float,
-        metavar="S",
-        default=0.066,
-        help="capture-to-arrival latency, s (default 0.066)",
+    _seconds(
+        tu, "--pose-latency-s", "--pose-latency", "pose_latency", 0.066, "capture-to-arrival latency, s (default 0.066)"
     )
-    add_flag(
-        tu,
-        "--pose-jitter-s",
-        "--pose-jitter",
-        dest="pose_jitter",
-        type=float,
-        metavar="S",
-        default=0.0,
-        help="std of the extra delay, s (default 0)",
-    )
+    _seconds(tu, "--pose-jitter-s", "--pose-jitter", "pose_jitter", 0.0, "std of the extra delay, s (default 0)")
     tu.add_argument("--pose-noise-m", type=float, default=0.0005, help="position noise std, m (default 0.0005)")
     tu.add_argument("--pose-noise-rad", type=float, default=0.0035, help="heading noise std, rad (default 0.0035)")
     tu.add_argument("--pose-dropout", type=float, default=0.0, help="fraction of frames lost (default 0)")
@@ -557,26 +514,8 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--controller", default="dob", help="controller to tune (default dob)")
     tu.add_argument("--disturbance", default="realistic", help="disturbance profile (default realistic)")
     tu.add_argument("--load-kg", type=float, default=5.0, help="payload, kg (default 5)")
-    add_flag(
-        tu,
-        "--duration-s",
-        "--duration",
-        dest="duration",
-        type=float,
-        metavar="S",
-        default=60.0,
-        help="length of each search run, s (default 60)",
-    )
-    add_flag(
-        tu,
-        "--settle-s",
-        "--settle",
-        dest="settle",
-        type=float,
-        metavar="S",
-        default=30.0,
-        help="steady state from, s (default 30)",
-    )
+    _seconds(tu, "--duration-s", "--duration", "duration", 60.0, "length of each search run, s (default 60)")
+    _seconds(tu, "--settle-s", "--settle", "settle", 30.0, "steady state from, s (default 30)")
     tu.add_argument("--seeds", type=int, default=1, help="noise seeds per course (default 1)")
     tu.add_argument("--samples", type=int, default=24, help="random settings tried first (default 24)")
     tu.add_argument("--rounds", type=int, default=3, help="rounds of local search around the best (default 3)")
@@ -614,29 +553,9 @@ def build_parser() -> argparse.ArgumentParser:
     bd.add_argument(
         "--disturbance", default="paper-literal", help="profile name or .toml/.json file (default paper-literal)"
     )
-    add_flag(
-        bd,
-        "--from-s",
-        "--from",
-        dest="start",
-        type=float,
-        metavar="S",
-        default=60.0,
-        help="window start, s (default 60)",
-    )
-    add_flag(
-        bd, "--to-s", "--to", dest="to", type=float, metavar="S", default=120.0, help="window end, s (default 120)"
-    )
-    add_flag(
-        bd,
-        "--dt-s",
-        "--dt",
-        dest="dt",
-        type=float,
-        metavar="S",
-        default=0.05,
-        help="control interval of the optimiser, s (default 0.05)",
-    )
+    _seconds(bd, "--from-s", "--from", "start", 60.0, "window start, s (default 60)")
+    _seconds(bd, "--to-s", "--to", "to", 120.0, "window end, s (default 120)")
+    _seconds(bd, "--dt-s", "--dt", "dt", 0.05, "control interval of the optimiser, s (default 0.05)")
     add_flag(
         bd,
         "--wheel-speed-limit",

@@ -3,7 +3,7 @@
 This script brings up a small simulated stack of its own on loopback: a zenoh router (in this
 process, on a free port, multicast scouting off so it meets nobody else), then the simulator and
 the controller as their own processes (``python -m cli simulator`` / ``controller``), as ``wmr up``
-would. It then makes one live run with ``services.common.live_run.live_run``, the code behind
+would. It then makes one live run with ``cli.live.live_run``, the code behind
 ``wmr experiment --live``: set the disturbance and the payload, reset the robot to the start
 pose, record every key to run.mcap, start, wait, stop, and write the offline files from what was
 on the wire. At the end it stops the processes it started.
@@ -27,8 +27,8 @@ from pathlib import Path
 
 import zenoh
 
+from cli.live import live_run
 from services.common.client import open_client
-from services.common.live_run import live_run
 from services.common.liveliness import alive_services
 from services.common.node import ZenohSettings, zenoh_config
 from wmr.config import ExperimentConfig, resolve

@@ -184,7 +184,9 @@ def test_wmr_up_starts_supervises_and_stops(tmp_path: Path) -> None:
 
         # A crashed service is restarted.
         assert (tmp_path / "logs" / "controller.log").read_text().count("starting: ") == 1
-        victims = subprocess.run(["pgrep", "-f", "--", f"-m cli controller --robot {ROBOT}"], capture_output=True, text=True)
+        victims = subprocess.run(
+            ["pgrep", "-f", "--", f"-m cli controller --robot {ROBOT}"], capture_output=True, text=True
+        )
         for p in victims.stdout.split():
             os.kill(int(p), signal.SIGKILL)
         wait_until(lambda: not service_alive(session, ROBOT, "controller"), 5, "controller gone")

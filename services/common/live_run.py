@@ -12,13 +12,10 @@ what was recorded. What the run shows as it goes is its caller's: :class:`RunEve
 
 from __future__ import annotations
 
-import argparse
 import bisect
 import contextlib
 import itertools
-import json
 import math
-import sys
 import threading
 import time
 import uuid
@@ -31,12 +28,12 @@ import numpy as np
 import zenoh
 
 from services.common import liveliness
-from services.common.client import open_client, query_sync
+from services.common.client import query_sync
 from wmr import keys
-from wmr.config import ExperimentConfig, Resolved, initial_pose, resolve
+from wmr.config import Resolved, initial_pose
 from wmr.conversions import pose_from_status, pose_from_truth, wheel_speeds_from_state
 from wmr.errors import ConfigError
-from wmr.experiment import default_title, json_ready, staged_dir, write_run_files
+from wmr.experiment import default_title, staged_dir, write_run_files
 from wmr.messages import (
     BridgeHealth,
     CommandReply,
@@ -54,13 +51,13 @@ from wmr.messages import (
     WheelState,
     decode,
 )
-from wmr.metrics import compute_metrics, format_metrics
+from wmr.metrics import compute_metrics
 from wmr.model import h_matrix, slip_disturbance, tracking_error
 from wmr.sim import COLUMNS, RunResult
 from wmr.types import Pose
 
 if TYPE_CHECKING:
-    from wmr.campaign import PlannedRun
+    pass
 
 LIVE_END_MARGIN_S = 1.0  #: s the controller's own end of a run comes after the script's stop
 OUTAGE_GRACE_S = 10.0  #: default: how long the controller or the bridge may be away before the run ends, s
@@ -396,40 +393,6 @@ class RunEvents:
         return default_title(rs.cfg, live=True)
 
 
-class TerminalEvents(RunEvents):
-    """``wmr experiment --live`` and ``wmr campaign run --live``: a progress bar on a terminal
-    (none with ``quiet`` or without a terminal) and every line on stderr."""
-
-    def __init__(self, duration: float, quiet: bool = False) -> None:
-        self.duration, self.quiet = duration, quiet
-        self.bar: Any = None
-
-    def tick(self, elapsed: float) -> None:
-        if self.bar is None:
-            from tqdm import tqdm
-
-            self.bar = tqdm(
-                total=round(self.duration),
-                unit="s",
-                disable=self.quiet or not sys.stderr.isatty(),
-                file=sys.stderr,
-                leave=False,
-            )
-        self.bar.n = min(round(elapsed), self.bar.total)
-        self.bar.refresh()
-
-    def say(self, line: str) -> None:
-        if self.bar is not None:
-            self.bar.write(line, file=sys.stderr)
-        else:
-            print(line, file=sys.stderr)
-
-    def finishing(self, interrupted: bool, ran_s: float) -> None:
-        if self.bar is not None:
-            self.bar.close()
-            self.bar = None
-
-
 @dataclass
 class Recording:
     """What listens while a run lasts: the recorder (run.mcap), the collector and the liveliness watch."""
@@ -664,39 +627,6 @@ def live_results(
     return run, metrics, {**lr.rs.to_dict(), "live": live}
 
 
-def live_run(
-    session: zenoh.Session,
-    robot: str,
-    connect: str,
-    rs: Resolved,
-    out: Path,
-    *,
-    simulated: bool,
-    force: bool = False,
-    quiet: bool = False,
-    report: bool = True,
-    replace: bool = False,
-    origin: str = "script",
-    grace_s: float = OUTAGE_GRACE_S,
-) -> dict[str, Any]:
-    """One :class:`LiveRun` from a terminal (a progress bar, lines on stderr); its metrics."""
-    run = LiveRun(
-        session,
-        robot,
-        rs,
-        out,
-        simulated,
-        connect=connect,
-        force=force,
-        report=report,
-        replace=replace,
-        origin=origin,
-        grace_s=grace_s,
-        events=TerminalEvents(rs.cfg.duration, quiet),
-    )
-    return run.run()
-
-
 def left_by(collector: Collector, t0: float) -> ControllerStatusMsg | None:
     """The controller's newest status if it shows that the run is over (stopped, e-stopped or
     finished by the controller), None while it runs (or no status since the start came)."""
@@ -720,102 +650,3 @@ def replaced_by(collector: Collector, run_id: str, t0: float) -> str:
             return f"replaced by run {st.run_id!r}{who}"
         return ""
     return ""
-
-
-def place_robot(rs: Resolved, wait: bool) -> None:
-    """On hardware: say where the robot goes (and wait for Enter when a person is at the terminal)."""
-    pose0 = initial_pose(rs.trajectory, rs.cfg.initial_offset)
-    print(
-        f"hardware: place the robot at x={pose0.x:.3f} m, y={pose0.y:.3f} m, theta={pose0.theta:.3f} rad",
-        file=sys.stderr,
-    )
-    if wait and sys.stdin.isatty():
-        input("press Enter when it is there (Ctrl-C stops the campaign) ")
-
-
-def run_live(a: argparse.Namespace, cfg: ExperimentConfig) -> int:
-    rs = resolve(cfg)
-    out = Path(a.out)
-    session = open_client(a.connect)
-    try:
-        simulated = check_stack(session, a.robot, a.connect)
-        if not simulated:
-            place_robot(rs, wait=False)
-        metrics = live_run(
-            session,
-            a.robot,
-            a.connect,
-            rs,
-            out,
-            simulated=simulated,
-            force=a.force,
-            quiet=a.quiet,
-            report=not a.no_report,
-            replace=getattr(a, "replace", False),
-            grace_s=getattr(a, "outage_grace_s", None) or OUTAGE_GRACE_S,
-        )
-    finally:
-        session.close()
-    if a.json:
-        print(json.dumps(json_ready(metrics), indent=2))
-    else:
-        print(format_metrics(metrics))
-        print(
-            f"wrote {out}/: config.json metrics.json timeseries.csv run.mcap" + ("" if a.no_report else " report.png")
-        )
-    faults = fault_lines(metrics)
-    for line in faults:  # last, where the user looks
-        print(f"wmr: {line}", file=sys.stderr)
-    cause = metrics.get("interrupt_cause")
-    if metrics["interrupted"]:
-        print(f"wmr: interrupted ({cause}); what was recorded is kept in {out}/", file=sys.stderr)
-        return 130 if cause == "Ctrl-C" else EXIT_FAULT
-    if faults and getattr(a, "strict", False):
-        print("wmr: --strict: the run had faults (above)", file=sys.stderr)
-        return EXIT_STRICT
-    return 0 if metrics["finite"] else 1
-
-
-class LiveRunner:
-    """``wmr campaign run --live``: each planned run through the running stack, in real time.
-
-    One zenoh session for the whole campaign; the stack is checked before every run (a
-    campaign can outlive a restarted service). On hardware it asks for the robot to be
-    placed before each run.
-    """
-
-    def __init__(self, connect: str, robot: str, *, quiet: bool = False) -> None:
-        self.connect, self.robot, self.quiet = connect, robot, quiet
-        self.session: zenoh.Session | None = None
-
-    def __enter__(self) -> LiveRunner:
-        self.session = open_client(self.connect)
-        try:
-            check_stack(self.session, self.robot, self.connect)
-        except BaseException:
-            self.session.close()
-            raise
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        if self.session is not None:
-            self.session.close()
-
-    def __call__(self, p: PlannedRun, folder: Path, report: bool) -> dict[str, Any]:
-        assert self.session is not None, "use LiveRunner as a context manager"
-        rs = resolve(p.config)
-        simulated = check_stack(self.session, self.robot, self.connect)
-        if not simulated:
-            place_robot(rs, wait=True)
-        return live_run(
-            self.session,
-            self.robot,
-            self.connect,
-            rs,
-            folder,
-            simulated=simulated,
-            force=True,
-            quiet=self.quiet,
-            report=report,
-            origin="campaign",
-        )
