@@ -61,7 +61,7 @@ def _seconds(p: Any, flag: str, old: str, dest: str, default: float, text: str) 
 
 
 def add_experiment_args(p: argparse.ArgumentParser) -> None:
-    """The flags that define one run (shared by offline and, later, live experiments)."""
+    """The flags that define one run (offline and live experiments alike)."""
     from wmr.controllers import CONTROLLERS
     from wmr.disturbances import BUILTIN_PROFILES
     from wmr.trajectories import TRAJECTORIES

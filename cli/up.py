@@ -172,7 +172,7 @@ class Supervisor:
             if name == "simulator" and "vision" in names:
                 argv += ["--pose-hz", "0"]  # poses come from camera-sim's frames through vision
             elif name == "vision":
-                argv += ["--source", f"zenoh:{keys.PREFIX}/{self.robot}/camera/frame"]
+                argv += ["--source", f"zenoh:{keys.key(self.robot, 'camera/frame')}"]
             if name == "controller":
                 argv += ["--pose-source", "vision" if "vision" in names else "sim-camera"]
                 if getattr(args, "resume", False):

@@ -34,11 +34,7 @@ LINGER_S = 0.3  #: after the last message, before closing (lets zenoh send what 
 
 def rename(topic: str, robot: str | None) -> str:
     """``wmr/<old>/<rest>`` -> ``wmr/<robot>/<rest>`` (other topics, or robot None: unchanged)."""
-    prefix, _, rest = topic.partition("/")
-    _old, sep, suffix = rest.partition("/")
-    if robot is None or prefix != keys.PREFIX or not sep:
-        return topic
-    return f"{keys.PREFIX}/{robot}/{suffix}"
+    return topic if robot is None else keys.with_robot(topic, robot)
 
 
 def recorded_robot(topic: str) -> str | None:

@@ -180,6 +180,25 @@ def alive_key(robot: str, service: str) -> str:
     return f"{PREFIX}/{robot}/alive/{service}"
 
 
+def robot_prefix(robot: str) -> str:
+    """``wmr/<robot>/``: what every key of ``robot`` starts with."""
+    return f"{PREFIX}/{robot}/"
+
+
+def every_key(robot: str) -> str:
+    """The key expression of every key of ``robot`` (``wmr/<robot>/**``: the recorder's tap)."""
+    return robot_prefix(robot) + "**"
+
+
+def with_robot(key: str, robot: str) -> str:
+    """``key`` (``wmr/<other>/<suffix>``) for ``robot`` instead; another key unchanged."""
+    prefix, _, rest = key.partition("/")
+    _old, sep, suffix = rest.partition("/")
+    if prefix != PREFIX or not sep:
+        return key
+    return robot_prefix(robot) + suffix
+
+
 def _range(prop: dict[str, Any]) -> str:
     """A field's bound as the schema states it (decode refuses values outside)."""
     for alt in prop.get("anyOf", ()) or ():  # e.g. a table or null

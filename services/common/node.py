@@ -276,7 +276,7 @@ class Node:
     def refuse_unknown(self, group: str) -> None:
         """Answer any query under ``<group>/`` that no queryable of this node serves with
         ok=false naming the known commands (and count it), instead of leaving it unanswered."""
-        base = f"{keys.PREFIX}/{self.robot}/"
+        base = keys.robot_prefix(self.robot)
         prefix = f"{base}{group}/"
 
         def on_query(query: zenoh.Query) -> None:  # zenoh thread

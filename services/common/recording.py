@@ -199,7 +199,7 @@ class Recorder:
     ) -> None:
         self.path = Path(path)
         self.robot = robot
-        self.key_expr = f"{keys.PREFIX}/{robot}/**"
+        self.key_expr = keys.every_key(robot)
         self.flush_interval = require_positive("flush_interval", flush_interval)
         if self.path.exists() and not overwrite:
             raise ConfigError(f"{self.path} already exists (refusing to overwrite a recording; use --force)")
@@ -224,7 +224,7 @@ class Recorder:
         self._error: BaseException | None = None
         self.dropped = 0  #: samples lost because the writer fell QUEUE_LIMIT behind
         #: camera frames are ~30 MB/s raw: left out unless asked for
-        self._skip = () if frames else (f"{keys.PREFIX}/{robot}/camera/frame",)
+        self._skip = () if frames else (keys.key(robot, "camera/frame"),)
         try:
             self._writer.start(profile="", library=f"wmr-dob {__version__} (mcap-python)")
             self._writer.add_metadata("wmr", {"robot": robot, "key_expr": self.key_expr, "version": __version__})
