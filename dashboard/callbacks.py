@@ -13,15 +13,14 @@ import html
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from dashboard.load_test import LoadTestRequest
+from dashboard.service import Dashboard
+from dashboard.widgets import Widgets
 from wmr.errors import ConfigError
 from wmr.messages import CommandReply
 from wmr.trajectories import Waypoints
-
-if TYPE_CHECKING:
-    from dashboard.ui import Ui
 
 
 def client_of(event: Any) -> Any:
@@ -30,17 +29,19 @@ def client_of(event: Any) -> Any:
 
 
 class Callbacks:
-    """The page's callbacks, wired to the widgets of ``ui`` and to its dashboard."""
+    """The page's callbacks, wired to the widgets of ``ui`` and to its dashboard ``dash``;
+    ``hold_scene`` is called first thing when a command button is pressed."""
 
-    def __init__(self, ui: Ui) -> None:
+    def __init__(self, ui: Widgets, dash: Dashboard, hold_scene: Callable[[], None]) -> None:
         self.ui = ui
-        self.dash = ui.dash
+        self.dash = dash
+        self.hold_scene = hold_scene
 
     def command(self, act: Callable[[Any], None]) -> Callable[[Any], None]:
         """A command button's callback: hold the scene, then ``act(client)``."""
 
         def on_click(event: Any) -> None:
-            self.ui.hold_scene()
+            self.hold_scene()
             act(client_of(event))
 
         return on_click

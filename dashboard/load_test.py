@@ -19,17 +19,33 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
-from dashboard.state import LoadTest
+from dashboard.config import DashboardConfig
+from dashboard.state import DashboardState, LoadTest
 from services.common.live_run import LiveRun, RunEvents
+from services.common.node import Node
 from wmr.config import ExperimentConfig, Resolved, resolve
 from wmr.errors import ConfigError
 from wmr.messages import CommandReply, ControllerStatusMsg
 from wmr.trajectories import Waypoints, make_trajectory
 
-if TYPE_CHECKING:
-    from dashboard.service import Dashboard
+
+class Host(Protocol):
+    """What a load test needs of the dashboard it runs in (:class:`dashboard.service.Dashboard`)."""
+
+    node: Node
+    cfg: DashboardConfig
+    state: DashboardState
+    wake: asyncio.Event  #: set to push the status boxes now
+    own_runs: set[str]  #: ids of the runs this dashboard started
+
+    def noted(self, suffix: str, reply: CommandReply, client: Any = None) -> CommandReply: ...
+
+    def refuse(
+        self, command: str, error: str, client: Any = None, detail: dict[str, Any] | None = None
+    ) -> CommandReply: ...
+
 
 log = logging.getLogger("wmr.dashboard")
 
@@ -56,7 +72,7 @@ class LoadTestRequest:
 class PageEvents(RunEvents):
     """A live run's progress, shown on the page: each call is handed to the dashboard's loop."""
 
-    def __init__(self, dash: Dashboard, load: LoadTest, period: float, req: LoadTestRequest, client: Any) -> None:
+    def __init__(self, dash: Host, load: LoadTest, period: float, req: LoadTestRequest, client: Any) -> None:
         self.dash, self.load, self.period, self.req, self.client = dash, load, period, req, client
 
     def _on_loop(self, fn: Callable[[], object]) -> None:
@@ -108,7 +124,7 @@ def new_folder(runs_dir: Path) -> Path:
     raise ConfigError(f"cannot make a new folder under {runs_dir}")
 
 
-async def run_load_test(dash: Dashboard, req: LoadTestRequest, client: Any = None) -> None:
+async def run_load_test(dash: Host, req: LoadTestRequest, client: Any = None) -> None:
     """On the dashboard's loop: check ``req``, run it (in a worker thread) and show the results."""
     cmd = "load test"
     s = dash.state

@@ -9,16 +9,14 @@ between frames. Both run on the dashboard's loop.
 from __future__ import annotations
 
 import time
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from dashboard.callbacks import Callbacks
 from dashboard.charts import scales
 from dashboard.page_text import health_text, load_text, status_text
 from dashboard.scene import Scene
+from dashboard.service import Dashboard
 from dashboard.widgets import Widgets
-
-if TYPE_CHECKING:
-    from dashboard.service import Dashboard
 
 
 class Ui(Widgets):
@@ -34,7 +32,7 @@ class Ui(Widgets):
         self.scene_held_until = 0.0  #: no scene updates before this time (see :meth:`hold_scene`)
         self.scene = Scene(server)
         super().__init__(server, dash.tuning, float(dash.cfg.window_s))
-        self.callbacks = Callbacks(self)
+        self.callbacks = Callbacks(self, dash, self.hold_scene)
         self.callbacks.wire()
 
     @property

@@ -1,7 +1,7 @@
 """The run machine's answers to ``controller/start``, ``stop``, ``estop``, ``clear`` and
 ``gains``, and what it does when the process starts (:func:`restore`) and stops (:func:`shutdown`).
 
-Each function changes a :class:`~services.controller.run_machine.RunMachine` and adds its
+Each function changes a :class:`~services.controller.machine_state.MachineState` and adds its
 :class:`~services.controller.outputs.Reply` (and any zero command) to the machine's outbox.
 No zenoh here.
 """
@@ -18,16 +18,16 @@ from services.controller.state_file import ESTOP, IDLE, RUNNING
 from wmr.messages import CommandReply, SetGains, StartRequest, StopRequest
 
 if TYPE_CHECKING:
-    from services.controller.run_machine import RunMachine
+    from services.controller.machine_state import MachineState
 
 log = logging.getLogger("wmr.controller")
 
 
-def _reply(m: RunMachine, ok: bool, error: str = "", **detail: object) -> None:
+def _reply(m: MachineState, ok: bool, error: str = "", **detail: object) -> None:
     m.out.add(Reply(CommandReply(ok=ok, error=error, detail=dict(detail))))
 
 
-def start(m: RunMachine, req: StartRequest, t: float, mono: float) -> None:
+def start(m: MachineState, req: StartRequest, t: float, mono: float) -> None:
     if m.state == ESTOP:
         _reply(m, False, "emergency stop is active: send controller/clear before controller/start")
         return
@@ -64,7 +64,7 @@ def start(m: RunMachine, req: StartRequest, t: float, mono: float) -> None:
     _reply(m, True, **m.persist(t, detail))
 
 
-def stop(m: RunMachine, req: StopRequest, t: float, mono: float) -> None:
+def stop(m: MachineState, req: StopRequest, t: float, mono: float) -> None:
     if req.run_id and (m.run is None or m.run.run_id != req.run_id):
         active = m.run.label() if m.run is not None else "no run"
         _reply(
@@ -84,7 +84,7 @@ def stop(m: RunMachine, req: StopRequest, t: float, mono: float) -> None:
     _reply(m, True, **m.persist(t, {"state": m.state}))
 
 
-def estop(m: RunMachine, req: StopRequest, t: float, mono: float) -> None:
+def estop(m: MachineState, req: StopRequest, t: float, mono: float) -> None:
     """An e-stop always stops, whichever run it names."""
     log.warning("emergency stop%s", f" (sent for run {req.run_id!r})" if req.run_id else "")
     m.run, m.ramp = None, None
@@ -93,7 +93,7 @@ def estop(m: RunMachine, req: StopRequest, t: float, mono: float) -> None:
     _reply(m, True, **m.persist(t, {"state": m.state}))
 
 
-def clear(m: RunMachine, t: float, mono: float) -> None:
+def clear(m: MachineState, t: float, mono: float) -> None:
     if m.state != ESTOP:
         _reply(m, True, state=m.state, note="no emergency stop was active")
         return
@@ -103,7 +103,7 @@ def clear(m: RunMachine, t: float, mono: float) -> None:
     _reply(m, True, **m.persist(t, {"state": m.state}))
 
 
-def gains(m: RunMachine, req: SetGains, t: float) -> None:
+def gains(m: MachineState, req: SetGains, t: float) -> None:
     run = m.run
     if run is None:
         _reply(m, False, f"no run is active ({m.state}): start one with controller/start and its controller_params")
@@ -122,7 +122,7 @@ def gains(m: RunMachine, req: SetGains, t: float) -> None:
 # --- the process starts and stops ---------------------------------------------------------
 
 
-def restore(m: RunMachine, t: float) -> None:
+def restore(m: MachineState, t: float) -> None:
     """Take over the persisted state: an e-stop stays an e-stop, a run still in time resumes."""
     found = m.store.restore(m.cfg.robot, m.tuning, m.cfg.resume, t)
     if found == ESTOP:
@@ -141,7 +141,7 @@ def restore(m: RunMachine, t: float) -> None:
         )
 
 
-def shutdown(m: RunMachine, t: float, mono: float) -> None:
+def shutdown(m: MachineState, t: float, mono: float) -> None:
     """Leave the wheels at zero. The persisted run is kept but marked as cleanly stopped:
     only a crash (no shutdown) is resumed by default, a clean stop needs --resume."""
     was = m.state

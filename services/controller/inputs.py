@@ -15,10 +15,10 @@ from wmr.conversions import pose_from_msg
 from wmr.messages import PoseMsg, WheelState
 
 if TYPE_CHECKING:
-    from services.controller.run_machine import RunMachine
+    from services.controller.machine_state import MachineState
 
 
-def wheels(m: RunMachine, ws: WheelState, t: float, mono: float) -> None:
+def wheels(m: MachineState, ws: WheelState, t: float, mono: float) -> None:
     if m.fb.take_wheels(ws, mono) and m.fb.fused and not m.step_due:
         # One step after whatever else waits on the loop: after a stall the queued wheel
         # states and poses all go into the estimator first and one step follows, on the
@@ -27,7 +27,7 @@ def wheels(m: RunMachine, ws: WheelState, t: float, mono: float) -> None:
         m.out.add(StepSoon(0.0))
 
 
-def step_due(m: RunMachine, t: float, mono: float) -> None:
+def step_due(m: MachineState, t: float, mono: float) -> None:
     """A step on the pose the estimator gives for now (the newest wheel state is in)."""
     m.step_due = False
     if m.run is None or m.state != RUNNING:
@@ -41,7 +41,7 @@ def step_due(m: RunMachine, t: float, mono: float) -> None:
         m.step(t, m.fb.est.pose_at(t), t, t, mono)
 
 
-def pose(m: RunMachine, p: PoseMsg, t: float, mono: float) -> None:
+def pose(m: MachineState, p: PoseMsg, t: float, mono: float) -> None:
     fb = m.fb
     if not all(math.isfinite(v) for v in (p.stamp, p.x, p.y, p.theta)):
         m.out.add(Reject("pose", "non-finite pose"))
@@ -73,7 +73,7 @@ def pose(m: RunMachine, p: PoseMsg, t: float, mono: float) -> None:
     m.step(p.stamp, pose_from_msg(p), p.stamp, t, mono)
 
 
-def pose_fused(m: RunMachine, p: PoseMsg, t: float, mono: float) -> None:
+def pose_fused(m: MachineState, p: PoseMsg, t: float, mono: float) -> None:
     """A camera pose for the estimator; the steps come with the wheel states."""
     verdict, prev_valid = m.fb.take_pose_fused(p, t)
     if verdict == "invalid":

@@ -16,16 +16,30 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from services.common.settings import Setting, Settings
-from services.simulator.plant import GRID_S, grid_finite, sample_profile
 from services.simulator.serial_ports import parse_address
-from wmr.disturbances import BUILTIN_PROFILES, load_profile
+from wmr.disturbances import BUILTIN_PROFILES, DisturbanceGrid, DisturbanceProfile, load_profile
 from wmr.errors import ConfigError, require_finite, require_non_negative, require_positive
 from wmr.mcu import McuConfig
 from wmr.messages import ARENA_M, PAYLOAD_MAX_KG
 from wmr.params import InnerLoopParams, MotorParams, Payload, PlantParams, RobotParams
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
+
+
+GRID_S = 1.0  #: the disturbance profile is sampled this many seconds at a time
+
+
+def sample_profile(profile: DisturbanceProfile, t0: float, dt: float, n: int) -> DisturbanceGrid:
+    """``profile.grid`` without numpy's overflow warnings (non-finite samples are caught later)."""
+    with np.errstate(all="ignore"):
+        return profile.grid(t0, dt, n)
+
+
+def grid_finite(grid: DisturbanceGrid) -> bool:
+    return all(math.isfinite(v) for column in grid for v in column)
 
 
 @dataclass(frozen=True)

@@ -15,36 +15,20 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING
 
-import numpy as np
-
+from services.simulator.config import GRID_S, SimulatorConfig, grid_finite, sample_profile
 from wmr.disturbances import DisturbanceGrid, DisturbanceProfile, load_profile
 from wmr.messages import PAYLOAD_MAX_KG
 from wmr.model import PlantConsts, PlantState, advance, initial_state, plant_consts
 from wmr.types import Pose
 
-if TYPE_CHECKING:
-    from services.simulator.config import SimulatorConfig
-
 log = logging.getLogger("wmr.simulator")
 
 MAX_LAG_S = 0.5  #: further behind the wall clock than this, skip ahead instead of catching up
-GRID_S = 1.0  #: the disturbance profile is sampled this many seconds at a time
 
 
 def finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
-
-
-def sample_profile(profile: DisturbanceProfile, t0: float, dt: float, n: int) -> DisturbanceGrid:
-    """``profile.grid`` without numpy's overflow warnings (non-finite samples are caught later)."""
-    with np.errstate(all="ignore"):
-        return profile.grid(t0, dt, n)
-
-
-def grid_finite(grid: DisturbanceGrid) -> bool:
-    return all(math.isfinite(v) for column in grid for v in column)
 
 
 class WallClockPlant:
