@@ -38,6 +38,7 @@ import zenoh
 
 from dashboard.chromium import launch_chromium
 from services.common.node import ZenohSettings, zenoh_config
+from services.common.processes import stop_all
 from wmr import keys
 from wmr.messages import ControllerStatusMsg, decode
 
@@ -241,13 +242,7 @@ def main() -> int:
             browser.close()
         tap.sub.undeclare()
     finally:
-        for proc in procs.values():
-            proc.terminate()
-        for proc in procs.values():
-            try:
-                proc.wait(5)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+        stop_all(procs.values())
         session.close()
         router.close()
     result["goals"] = {

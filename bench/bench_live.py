@@ -28,6 +28,7 @@ import zenoh
 
 from services.common.client import query_sync
 from services.common.node import ZenohSettings, zenoh_config
+from services.common.processes import stop_all
 from wmr import keys
 from wmr.messages import PoseMsg, StartRequest, WheelCommandMsg, decode, encode
 
@@ -152,13 +153,7 @@ def main() -> int:
             bare += bare_round_trips(client, N // 2)
             stack += stack_round_trips(client, N // 2)
     finally:
-        for p in (echo, ctrl):
-            p.terminate()
-        for p in (echo, ctrl):
-            try:
-                p.wait(5)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_all((echo, ctrl))
         client.close()
         router.close()
     b, s = stats(bare), stats(stack)

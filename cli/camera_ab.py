@@ -37,6 +37,7 @@ import zenoh
 from services.common.client import query_sync
 from services.common.liveliness import wait_alive
 from services.common.node import ZenohSettings, zenoh_config
+from services.common.processes import stop_all
 from services.common.settings import add_flag
 from wmr import keys
 from wmr.messages import PoseMsg, ResetPose, decode, encode
@@ -244,15 +245,7 @@ def run_ab(
         return out
     finally:
         relay.close()
-        for proc in procs:
-            if proc.poll() is None:
-                proc.terminate()
-        for proc in procs:
-            try:
-                proc.wait(5)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_all(procs)
         session.close()
         router.close()
 

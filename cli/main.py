@@ -424,6 +424,17 @@ def cmd_keys(a: argparse.Namespace) -> int:
     return 0
 
 
+def _live_group(p: argparse.ArgumentParser, title: str, text: str) -> Any:
+    """``--live``, ``--robot`` and ``--connect``: where a run goes through the running stack."""
+    live = p.add_argument_group(f"{title} (through the running stack, in real time)")
+    live.add_argument("--live", action="store_true", help=text)
+    live.add_argument("--robot", default=os.environ.get("WMR_ROBOT", "sim"), help="robot name (default sim)")
+    live.add_argument(
+        "--connect", default=os.environ.get("WMR_CONNECT", "tcp/127.0.0.1:7447"), help="zenoh router endpoint"
+    )
+    return live
+
+
 def build_parser() -> argparse.ArgumentParser:
     from wmr import __version__
 
@@ -446,12 +457,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-report", action="store_true", help="skip report.png")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
-    live = p.add_argument_group("live runs (through the running stack, in real time)")
-    live.add_argument("--live", action="store_true", help="run through the stack started by `wmr up` and record it")
-    live.add_argument("--robot", default=os.environ.get("WMR_ROBOT", "sim"), help="robot name (default sim)")
-    live.add_argument(
-        "--connect", default=os.environ.get("WMR_CONNECT", "tcp/127.0.0.1:7447"), help="zenoh router endpoint"
-    )
+    live = _live_group(p, "live runs", "run through the stack started by `wmr up` and record it")
     live.add_argument(
         "--replace", action="store_true", help="take over a run that is already going (refused otherwise)"
     )
@@ -482,12 +488,7 @@ def build_parser() -> argparse.ArgumentParser:
     cr.add_argument("--force", action="store_true", help="redo every run, even those already finished in --out")
     cr.add_argument("--no-report", action="store_true", help="skip report.png for each run and comparison.png")
     cr.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
-    live = cr.add_argument_group("live campaigns (through the running stack, in real time)")
-    live.add_argument("--live", action="store_true", help="run every experiment through the stack started by `wmr up`")
-    live.add_argument("--robot", default=os.environ.get("WMR_ROBOT", "sim"), help="robot name (default sim)")
-    live.add_argument(
-        "--connect", default=os.environ.get("WMR_CONNECT", "tcp/127.0.0.1:7447"), help="zenoh router endpoint"
-    )
+    _live_group(cr, "live campaigns", "run every experiment through the stack started by `wmr up`")
     cr.set_defaults(func=cmd_campaign_run)
 
     tu = sub.add_parser(

@@ -31,6 +31,7 @@ from cli.live import live_run
 from services.common.client import open_client
 from services.common.liveliness import alive_services
 from services.common.node import ZenohSettings, zenoh_config
+from services.common.processes import stop_all
 from wmr.config import ExperimentConfig, resolve
 
 ROBOT = "example"
@@ -98,14 +99,7 @@ def main() -> None:
     finally:
         if session is not None:
             session.close()
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(5)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        stop_all(procs)
         router.close()
     print(
         f"live dob: steady RMS error {1e3 * metrics['steady_rms_error_m']:.3f} mm, "

@@ -144,13 +144,9 @@ def spawn_wmr(args: list[str], log: Path) -> subprocess.Popen[bytes]:
 
 def stop_process(p: subprocess.Popen[bytes]) -> None:
     """SIGTERM, then SIGKILL after 5 s; waits for the process either way."""
-    if p.poll() is None:
-        p.terminate()
-        try:
-            p.wait(5)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
+    from services.common.processes import stop_all
+
+    stop_all([p])
 
 
 def service_alive(session: Any, robot: str, service: str) -> bool:
