@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
+from typing import Any
 
 from services.controller.config import DEADMAN_EKF_S, DEADMAN_POSE_S, ControllerConfig
 from services.controller.feedback import WHEEL_STATE_MAX_AGE_S, Feedback
@@ -225,7 +226,7 @@ class MachineState:
 
     # --- persistence ------------------------------------------------------------------------
 
-    def persist(self, t: float, detail: dict[str, object]) -> dict[str, object]:
+    def persist(self, t: float, detail: dict[str, Any]) -> dict[str, Any]:
         """Save the state and run; ``detail`` with ``state_file`` (and ``warning`` if it failed)."""
         return self.store.save(self.state, self.run, t, detail)
 

@@ -77,7 +77,7 @@ class Outbox:
 
     def status(self, t: float, fields: dict[str, Any], pose: Pose | None = None, **law: Any) -> None:
         """A status: ``fields`` (state, reason, run and pose fields) and the law's (e1, ...)."""
-        numbers = {k: finite(v) if isinstance(v, float) else v for k, v in {**fields, **law}.items()}
+        numbers: dict[str, Any] = {k: finite(v) if isinstance(v, float) else v for k, v in {**fields, **law}.items()}
         if pose is not None:
             numbers.update(x=finite(pose.x), y=finite(pose.y), theta=finite(pose.theta))
         self.add(Publish("controller/status", ControllerStatusMsg(stamp=t, seq=self.seq["status"], **numbers)))

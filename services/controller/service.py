@@ -103,7 +103,7 @@ class ControllerService:
             ("controller/gains", SetGains, Gains),
         ]
         for key, kind, event in queries:
-            n.queryable(key, kind, self._guard_query(lambda req, event=event: self.ask(event(req))))
+            n.queryable(key, kind, self._guard_query(self._asker(event)))
         n.refuse_unknown("controller")
 
     def feed(self, event: Event) -> CommandReply | None:
@@ -158,6 +158,10 @@ class ControllerService:
                 log.exception("handling %s failed", type(msg).__name__)
 
         return call
+
+    def _asker(self, event: Callable[[Any], Event]) -> Callable[[Any], CommandReply]:
+        """The handler of a query whose request becomes ``event(req)`` for the machine."""
+        return lambda req: self.ask(event(req))
 
     @staticmethod
     def _guard_query(fn: Callable[[Any], CommandReply]) -> Callable[[Any], CommandReply]:

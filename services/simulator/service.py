@@ -91,9 +91,9 @@ class Simulator:
         self.node = node
         self.cfg = cfg
         self.plant = WallClockPlant(cfg)
+        self.failsafe = CommandFailsafe(cfg.robot.wheel_speed_limit, cfg.cmd_timeout_s)
         self.plant.on_diverged = lambda: self.failsafe.zero("timeout")
         self.camera = CameraModel(cfg, node.publisher("pose"))
-        self.failsafe = CommandFailsafe(cfg.robot.wheel_speed_limit, cfg.cmd_timeout_s)
         self.state_seq = 0
         self.state_k = 0  #: wheels/state samples since the last restart
         self.next_state_step = 0

@@ -101,6 +101,7 @@ def check_pose_key(suffix: str) -> str:
 
 
 def run_offline(c: VisionConfig, cfg: TrackerConfig) -> int:
+    assert c.calibration is not None and c.out is not None, "main() resolves both first"
     src = open_source(c.source, c.folder_rate_hz, c.latency_s)
     tracking = Tracking(c.calibration, cfg, lambda text: print(f"wmr vision: note: {text}", file=sys.stderr))
     out = CsvOut(c.out)
@@ -299,6 +300,7 @@ def _pace(frames: Iterator[Frame], live: bool) -> Iterator[Frame]:
 
 
 async def serve_vision(node: Node, c: VisionConfig, cfg: TrackerConfig) -> None:
+    assert c.calibration is not None, "main() resolves it first"
     tracking = Tracking(c.calibration, cfg)
     svc = Service(node, c, tracking, CsvOut(c.out) if c.out else None)
     pose_key = node.key(c.pose_key)
@@ -352,9 +354,10 @@ def main(argv: list[str] | None = None) -> int:
             src = open_source(c.source, c.folder_rate_hz, c.latency_s)  # an unreadable source fails here, clearly
             size = src.first_size()
             src.close()
-        c = dataclasses.replace(c, calibration=resolve_calibration(c))
-        if c.calibration != SIM_CALIBRATION:
-            cam = load_camera(c.calibration)  # a bad calibration fails here
+        calibration = resolve_calibration(c)
+        c = dataclasses.replace(c, calibration=calibration)
+        if calibration != SIM_CALIBRATION:
+            cam = load_camera(calibration)  # a bad calibration fails here
             MarkerTracker(cam if size is None else cam.for_frames(*size), cfg)  # so does one for other frames
         if c.out and not c.publish:
             if kind_of(c.source) == "zenoh":
