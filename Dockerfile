@@ -1,6 +1,6 @@
 # syntax=docker/dockerfile:1
 # One image for every process of the stack (wmr router, simulator, camera-sim, vision,
-# controller, motor_bridge, dashboard, record, ...): docker/compose.yaml picks the command.
+# controller, motor-bridge, dashboard, record, ...): docker/compose.yaml picks the command.
 #
 #   docker build -t wmr-dob .            # from the repository root
 #   docker run --rm wmr-dob wmr --help
@@ -35,6 +35,7 @@ COPY README.md ./
 COPY wmr ./wmr
 COPY services ./services
 COPY dashboard ./dashboard
+COPY cli ./cli
 RUN --mount=type=secret,id=pip_cert /opt/venv/bin/python -m pip install --quiet '.'
 
 FROM ${PYTHON_IMAGE}

@@ -859,6 +859,20 @@ def test_the_dependencies_layer_comes_before_the_code_and_lists_pyprojects_depen
     assert out.stdout.splitlines() == expected
 
 
+def test_the_image_holds_every_package_the_install_lists() -> None:
+    """Every top-level package pyproject.toml installs (the core, the services, the dashboard,
+    the command line) is copied into the build stage: an image without one cannot run `wmr`."""
+    import tomllib
+
+    include = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]
+    packages = sorted(p.rstrip("*") for p in include["include"])
+    copied = {v.split()[0] for k, v in stages((ROOT / "Dockerfile").read_text())[0] if k == "COPY"}
+    assert packages == ["cli", "dashboard", "services", "wmr"]
+    assert set(packages) <= copied, set(packages) - copied
+    allowed = {line[1:].rstrip("/") for line in (ROOT / ".dockerignore").read_text().splitlines() if line[:1] == "!"}
+    assert set(packages) <= allowed, set(packages) - allowed  # and in the build context
+
+
 def test_the_image_is_slim_non_root_and_healthcheck_friendly() -> None:
     dockerfile = (ROOT / "Dockerfile").read_text()
     args = dict(re.findall(r"^ARG (\w+)=(\S+)", dockerfile, re.M))
