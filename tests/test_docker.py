@@ -960,7 +960,7 @@ def test_the_dockerignore_sends_only_what_the_build_needs() -> None:
         assert files, src
         for f in files:
             assert not ignored(f.relative_to(ROOT).as_posix(), rules), f
-    assert {s.name for s in needed} == {"pyproject.toml", "README.md", "wmr", "services", "dashboard"}
+    assert {s.name for s in needed} == {"pyproject.toml", "README.md", "wmr", "services", "dashboard", "cli"}
 
 
 # --- system libraries the image needs ---------------------------------------------------------
