@@ -109,7 +109,8 @@ class Dashboard:
 
     async def command(self, suffix: str, req: Message, client: Any = None, timeout: float = 2.0) -> CommandReply:
         """Send one command, record its reply for the page, return it."""
-        reply = await query(self.node.session, self.node.key(suffix), req, timeout=timeout)
+        key = self.node.allowed_key(suffix, "read")  # a command the key table gives the dashboard
+        reply = await query(self.node.session, key, req, timeout=timeout)
         return self.noted(suffix, reply, client)
 
     def noted(self, suffix: str, reply: CommandReply, client: Any = None) -> CommandReply:
@@ -153,7 +154,7 @@ class Dashboard:
             run_id=uuid.uuid4().hex[:12],
             origin="dashboard",
         )
-        key = self.node.key("controller/start")
+        key = self.node.allowed_key("controller/start", "read")
         check = await query(self.node.session, key, msgspec.structs.replace(req, check=True))
         if not check.ok:
             return self.refuse("controller/start", check.error, client)

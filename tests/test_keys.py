@@ -77,6 +77,10 @@ def test_a_node_refuses_to_declare_outside_its_rows(zenoh_router: str) -> None:
             node.queryable("sim/reset", PoseMsg, lambda msg: None)  # type: ignore[arg-type, return-value]
         with pytest.raises(ConfigError, match="vision may not publish camera/frame"):
             node.raw_publisher("camera/frame")
+        with pytest.raises(ConfigError, match="vision may not send controller/start"):
+            node.allowed_key("controller/start", "read")  # what the dashboard's commands go through
+        with pytest.raises(ConfigError, match="vision may not watch alive/<service>"):
+            node.watch_liveliness(keys.alive_key(ROBOT, "*"), lambda key, alive: None)
         node.loop.close()
     finally:
         session.close()

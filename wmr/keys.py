@@ -143,8 +143,11 @@ def check_role(service: str, suffix: str, role: str) -> None:
     except KeyError:
         raise ConfigError(f"{service}: {suffix!r} is not a key of the table (wmr keys lists them)") from None
     if not k.allows(service, role):
-        verb = {("pub", "write"): "publish", ("pub", "read"): "subscribe to", ("query", "write"): "answer",
-                ("query", "read"): "send"}.get((k.kind, role), role)  # fmt: skip
+        verbs = {
+            ("pub", "write"): "publish", ("pub", "read"): "subscribe to", ("query", "write"): "answer",
+            ("query", "read"): "send", ("liveliness", "read"): "watch", ("liveliness", "write"): "declare",
+        }  # fmt: skip
+        verb = verbs.get((k.kind, role), role)
         names = k.writer if role == "write" else k.reader
         raise ConfigError(
             f"{service} may not {verb} {suffix}: the key table (wmr/keys.py) gives it to {names}; add "

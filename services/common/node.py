@@ -311,7 +311,9 @@ class Node:
             log.warning("%s: rejected input on %s (%d so far): %s", self.name, key, n, reason)
 
     def watch_liveliness(self, pattern: str, handler: Callable[[str, bool], None]) -> None:
-        """``handler(key, alive)`` on the loop for every token matching ``pattern`` (incl. existing)."""
+        """``handler(key, alive)`` on the loop for every token matching ``pattern`` (incl. existing);
+        the key table must list this service among the liveliness watchers."""
+        keys.check_role(self.name, "alive/<service>", "read")
 
         def on_sample(sample: zenoh.Sample) -> None:
             alive = sample.kind == zenoh.SampleKind.PUT
