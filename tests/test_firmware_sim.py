@@ -227,19 +227,23 @@ def test_crc_damaged_truncated_and_wrong_length_frames_are_refused(fw: Firmware,
 def test_the_watchdog_zeroes_pwm_250_ms_of_mcu_time_after_the_last_command(fw: Firmware, host: Host) -> None:
     host.hello(watchdog_ms=None)  # the firmware's own 250 ms
     host.drive(4.0, 4.0, 0.5)
-    host.send(p.SetSpeed(4.0, 4.0), p.Ping(token=77))  # the PONG stamps the last command's MCU time
-    pong = host.wait_for(lambda m: isinstance(m, p.Pong), "PONG")
-    assert isinstance(pong, p.Pong) and pong.token == 77
+    # Two PINGs around the last command, in one write: their PONGs bracket the MCU time the
+    # command arrived at (the frames reach the UART one after the other, a millisecond or so
+    # apart, and more when the harness hands them over in two reads).
+    host.send(p.Ping(token=76), p.SetSpeed(4.0, 4.0), p.Ping(token=77))
+    after = host.wait_for(lambda m: isinstance(m, p.Pong) and m.token == 77, "the second PONG")
+    before = next(m for m in reversed(host.got) if isinstance(m, p.Pong) and m.token == 76)
+    assert isinstance(before, p.Pong) and isinstance(after, p.Pong) and before.t_us <= after.t_us
     err = host.wait_for(lambda m: isinstance(m, p.Error) and m.code == p.E_WATCHDOG, "the watchdog error")
     assert isinstance(err, p.Error) and err.detail == 250
     fb = host.feedback(lambda f: f.flags & p.F_WATCHDOG, "a feedback with the watchdog flag")
     assert fb.volts_right == fb.volts_left == 0.0 and fb.setpoint_right == 0.0
-    assert 250_000 <= fb.t_us - pong.t_us <= 262_000
+    assert fb.t_us - before.t_us >= 250_000 and fb.t_us - after.t_us <= 262_000
     # on the pins: the PWM duty goes to zero 250 ms after the command (within a PI period or two)
     rows = fw.rows_until(fb.t_us)
-    t_zero = next(r[0] for r in rows if r[0] > pong.t_us and r[3] == 0.0 and r[4] == 0.0)
-    assert 249_000 <= t_zero - pong.t_us <= 253_000
-    assert all(r[3] > 0 for r in rows if pong.t_us <= r[0] <= pong.t_us + 240_000)
+    t_zero = next(r[0] for r in rows if r[0] > after.t_us and r[3] == 0.0 and r[4] == 0.0)
+    assert t_zero - before.t_us >= 249_000 and t_zero - after.t_us <= 253_000
+    assert all(r[3] > 0 for r in rows if after.t_us <= r[0] <= before.t_us + 240_000)
 
 
 def test_estop_zeroes_the_motors_until_clear(fw: Firmware, host: Host) -> None:
