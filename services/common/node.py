@@ -190,7 +190,7 @@ class Node:
         Invalid payloads (bad JSON, wrong schema, NaN) are counted in ``rejected`` and logged,
         never passed on.
         """
-        key = self.allowed_key(suffix, "read")
+        key = self.key(suffix)  # raw_subscriber below checks it against the key table
 
         def deliver(payload: bytes) -> None:
             try:

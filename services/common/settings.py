@@ -191,17 +191,13 @@ class Settings:
             if s.is_table:
                 continue
             text = f"{s.help} [{self.env_name(s)}]"
-            flags = [s.flag] + ["--" + a.replace("_", "-") for a in s.aliases]
+            old = ["--" + a.replace("_", "-") for a in s.aliases]
             if s.kind is bool:
-                group.add_argument(s.flag, dest=s.dest, action=argparse.BooleanOptionalAction, default=None, help=text)
-                for old in flags[1:]:
-                    group.add_argument(old, dest=s.dest, action=argparse.BooleanOptionalAction, default=None,
-                                       help=argparse.SUPPRESS)  # fmt: skip
-                continue
-            kw: dict[str, Any] = {"dest": s.dest, "default": None, "metavar": s.metavar or _metavar(s)}
-            group.add_argument(s.flag, type=str, help=text, **kw)
-            for old in flags[1:]:
-                group.add_argument(old, type=str, help=argparse.SUPPRESS, **kw)
+                add_flag(group, s.flag, *old, dest=s.dest, action=argparse.BooleanOptionalAction, default=None,
+                         help=text)  # fmt: skip
+            else:
+                add_flag(group, s.flag, *old, dest=s.dest, type=str, default=None, metavar=s.metavar or _metavar(s),
+                         help=text)  # fmt: skip
 
     def file_table(self, file: Mapping[str, Any] | None) -> dict[str, Any]:
         """The part of a settings file that is this service's, keys normalised, unknown keys refused."""
