@@ -66,9 +66,11 @@ class Host:
         self.got += new
         return new
 
-    def wait_for(self, cond: Callable[[p.Msg], Any], what: str, timeout: float = WAIT) -> p.Msg:
-        """The first message from now on for which ``cond`` holds."""
-        start = len(self.got)
+    def wait_for(
+        self, cond: Callable[[p.Msg], Any], what: str, timeout: float = WAIT, since: int | None = None
+    ) -> p.Msg:
+        """The first message from now on (or from ``self.got[since]`` on) for which ``cond`` holds."""
+        start = len(self.got) if since is None else since
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             self.poll()
@@ -236,7 +238,10 @@ def test_the_watchdog_zeroes_pwm_250_ms_of_mcu_time_after_the_last_command(fw: F
     assert isinstance(before, p.Pong) and isinstance(after, p.Pong) and before.t_us <= after.t_us
     err = host.wait_for(lambda m: isinstance(m, p.Error) and m.code == p.E_WATCHDOG, "the watchdog error")
     assert isinstance(err, p.Error) and err.detail == 250
-    fb = host.feedback(lambda f: f.flags & p.F_WATCHDOG, "a feedback with the watchdog flag")
+    # the first feedback with the flag after the command, whenever the host got round to reading it
+    since = next(i for i, m in enumerate(host.got) if m is after)
+    fb = host.wait_for(lambda m: isinstance(m, p.Feedback) and m.flags & p.F_WATCHDOG, "the flag", since=since)
+    assert isinstance(fb, p.Feedback)
     assert fb.volts_right == fb.volts_left == 0.0 and fb.setpoint_right == 0.0
     assert fb.t_us - before.t_us >= 250_000 and fb.t_us - after.t_us <= 262_000
     # on the pins: the PWM duty goes to zero 250 ms after the command (within a PI period or two)
