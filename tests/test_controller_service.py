@@ -21,6 +21,7 @@ import logging
 import math
 import re
 import time
+import tomllib
 from collections.abc import AsyncIterator
 from pathlib import Path
 from types import SimpleNamespace
@@ -197,14 +198,18 @@ def at_circle_start() -> tuple[float, float, float]:
 
 @pytest.fixture
 def cfg(tmp_path: Path) -> ControllerConfig:
-    # The pose-driven loop (one step per pose, no estimator) and the core's default gains; the
-    # estimator's loop has its own tests below.
+    # The pose-driven loop (one step per pose, no estimator; the estimator's loop has its own
+    # tests in test_controller_estimator.py) with the live tuning's gains. The core's defaults
+    # (the paper's) leave this 30 Hz loop with a pose-to-wheel delay on the edge of stability:
+    # under a loaded CPU the later commands grow a period-2 oscillation (6.2, 5.6, 6.8, 4.6, 7.5,
+    # 3.7 rad/s on consecutive poses), which is the chatter the sensing issue measured, not a
+    # property of the service's ramp, deadman or restart that these tests are about.
     return ControllerConfig(
         deadman_s=0.2,
         idle_hz=10.0,
         ramp_s=0.5,
         state_file=tmp_path / "controller.json",
-        tuned=None,
+        tuned=LIVE_TUNING,
         estimator="none",
         pose_source="test",
     )
@@ -560,7 +565,8 @@ async def test_bad_start_and_gains_changes(
         reply = await ask(zenoh_client, "controller/gains", SetGains(params={"lambda1": 3.0, "L2": 50}))
         assert reply.ok, reply.error
         assert reply.detail["controller"]["lambda1"] == 3.0 and reply.detail["controller"]["L2"] == 50.0
-        assert reply.detail["controller"]["lambda2"] == 2.0  # the rest is kept
+        tuned = tomllib.loads(LIVE_TUNING.read_text())["controller_params"]
+        assert reply.detail["controller"]["lambda2"] == tuned["lambda2"]  # the rest is kept
         for bad, needle in [({"bogus": 1}, "bogus"), ({"lambda1": -1}, "lambda1"), ({"delta_mode": "x"}, "delta_mode")]:
             refused = await ask(zenoh_client, "controller/gains", SetGains(params=bad))
             assert not refused.ok and needle in refused.error, refused

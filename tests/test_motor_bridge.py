@@ -17,6 +17,7 @@ import zenoh
 from conftest import Tap
 
 from services.common.client import query_sync
+from services.motor_bridge.config import BridgeConfig
 from services.motor_bridge.link import SerialLink
 from services.simulator.serial_ports import PtyPort
 from wmr import keys
@@ -511,7 +512,7 @@ def test_impossible_feedback_is_dropped_counted_and_logged_once_a_second(
         sub.undeclare()
     assert bridge.returncode == 0
     # nothing impossible went out: every published state is finite and within the motor's physics
-    bound = 2 * 13.6
+    bound = BridgeConfig(port="unused").feedback_speed_max  # twice the motor's no-load speed
     assert raw and all(
         all(isinstance(s[k], float | int) and math.isfinite(s[k])
             for k in ("right", "left", "voltage_right", "voltage_left"))
@@ -524,7 +525,15 @@ def test_impossible_feedback_is_dropped_counted_and_logged_once_a_second(
     ), h
     text = log.read_text()
     lines = [ln for ln in text.splitlines() if "MCU feedback dropped" in ln]
-    assert "speed_right = 1e+09 rad/s is beyond 27.2 rad/s" in text or "speed_left = 3.4e+38" in text, text[-2000:]
+    # Each logged line names the field, its value and the limit it broke. Which of the four injected
+    # faults falls on a once-a-second log line depends on timing, so every one of them is accepted.
+    lim = f"{bound:.4g} rad/s"
+    said = [ln.split("so far): ", 1)[1] for ln in lines]
+    assert said and all(
+        w in (f"speed_right = 1e+09 rad/s is beyond {lim}", f"speed_left = 3.4e+38 rad/s is beyond {lim}",
+              "speed_right is nan", "volts_left = 100 V is beyond 12 V")
+        for w in said
+    ), said  # fmt: skip
     assert 1 <= len(lines) <= elapsed + 1, lines  # at most once a second
     # the good frames still flow: about 90 of 100 a second
     good = [m for m in tap.messages("wheels/state", t1)]
