@@ -450,11 +450,21 @@ def test_a_wheels_cmd_flood_does_not_flood_the_serial_link(
     try:
         t0 = time.time()
         tap.wait("bridge/health", lambda h: h.state == "connected", t0, 20, "bridge connected")
-        # the normal rate: a controller stepping at the MCU's 100 Hz feedback rate, for 4 s
-        n0 = time.monotonic()
-        n1 = _paced(pub, 400, 4.0, 2.0)
-        normal = emu.rate("SetSpeed", n0 + 1.0, n1)
-        normal_all = emu.rate("*", n0 + 1.0, n1)
+        # The reference: a controller stepping at the MCU's 100 Hz feedback rate, for 4 s. A stall of
+        # a loaded machine bunches those commands and the bridge coalesces them (once 69 frames/s
+        # instead of 93), which is not normal traffic: such a window is measured again, up to
+        # three times, and the least disturbed one is the reference.
+        tries: list[tuple[float, float, float]] = []  # (commands coalesced per published, SetSpeed/s, all/s)
+        for _ in range(3):
+            c0 = tap.messages("bridge/health", t0)[-1].commands_coalesced
+            n0 = time.monotonic()
+            n1 = _paced(pub, 400, 4.0, 2.0)
+            time.sleep(0.6)  # the window's last bridge/health
+            c1 = tap.messages("bridge/health", t0)[-1].commands_coalesced
+            tries.append(((c1 - c0) / 400, emu.rate("SetSpeed", n0 + 1.0, n1), emu.rate("*", n0 + 1.0, n1)))
+            if tries[-1][0] < 0.15:  # a quiet machine coalesces 3-7 % (10 ms windows, jittered)
+                break
+        _, normal, normal_all = min(tries)
         trips0 = emu.watchdog_trips()
         # the flood: 20 000 commands in 5 s, the newest always a different set-point
         f0 = time.monotonic()
@@ -469,7 +479,8 @@ def test_a_wheels_cmd_flood_does_not_flood_the_serial_link(
         print(
             f"serial link under a wheels/cmd flood: SET_SPEED {flood:.1f}/s vs {normal:.1f}/s at 100 Hz "
             f"commands (ratio {flood / normal:.3f}); all frames {flood_all:.1f}/s vs {normal_all:.1f}/s "
-            f"(ratio {flood_all / normal_all:.3f}); {20000 / (f1 - f0):.0f} commands/s published"
+            f"(ratio {flood_all / normal_all:.3f}); {20000 / (f1 - f0):.0f} commands/s published; reference "
+            f"windows (coalesced share, SET_SPEED/s, all/s): {[tuple(round(x, 3) for x in t) for t in tries]}"
         )
         assert flood <= 100.0 * 1.05, flood  # the bound by design: one set-point per 10 ms (--max-command-hz 100)
         assert flood <= 1.2 * normal, (flood, normal)
