@@ -155,7 +155,9 @@ def test_dashboard_drives_the_stack_from_the_browser(dashboard_stack: dict[str, 
             chart_before = page.evaluate(ERROR_CHART_JS)
             page.get_by_role("button", name="Start", exact=True).click(force=True)
             wait_until(lambda: status(page).get("state") == "running", 10, "running on the page")
-            assert status(page)["replyCmd"] == "controller/start"
+            # Start sends sim/reset, then controller/start; the controller's status can reach the page
+            # before the dashboard has the start's reply, so the reply is waited for too.
+            wait_until(lambda: status(page).get("replyCmd") == "controller/start", 10, "the start's reply on the page")
             # The run goes on (a loaded machine may be slow to show it: wait, do not sleep).
             wait_until(lambda: float(status(page).get("tRun", 0)) > 1.0, 15, "t_run past 1 s on the page")
             now = status(page)
