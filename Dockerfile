@@ -5,9 +5,10 @@
 #   docker build -t wmr-dob .            # from the repository root
 #   docker run --rm wmr-dob wmr --help
 #
-# Two stages: the first installs the project into a venv exactly as `make install` does (the
-# Makefile's $(STAMP) rule; tests/test_docker.py fails if the two drift apart), the second
-# copies only that venv onto a fresh base. Every dependency is a wheel (OpenCV is
+# Two stages make the image: the first installs the project into a venv exactly as `make install`
+# does (the Makefile's $(STAMP) rule; tests/test_docker.py fails if the two drift apart), the
+# second (runtime) copies only that venv onto a fresh base. `--target simavr` adds the real
+# firmware in simavr (built in the firmware stage) for docker/compose.simavr.yaml. Every dependency is a wheel (OpenCV is
 # opencv-python-headless, no libGL): no compiler and no extra system library in either stage.
 ARG PYTHON_IMAGE=python:3.11-slim-bookworm
 
@@ -38,7 +39,19 @@ COPY dashboard ./dashboard
 COPY cli ./cli
 RUN --mount=type=secret,id=pip_cert /opt/venv/bin/python -m pip install --quiet '.'
 
-FROM ${PYTHON_IMAGE}
+# The Uno build of the firmware and the simavr harness that runs it (firmware/Makefile's `sim`
+# target), for the image's simavr variant only: Debian's AVR toolchain, Arduino core and simavr.
+FROM ${PYTHON_IMAGE} AS firmware
+RUN apt-get update -qq \
+ && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+      make gcc libc6-dev gcc-avr avr-libc arduino-core-avr simavr libsimavr-dev libsimavrparts1 >/dev/null \
+ && rm -rf /var/lib/apt/lists/*
+WORKDIR /src
+COPY firmware ./firmware
+RUN make -C firmware sim && install -D -m 0755 firmware/build/wmr_sim /opt/wmr-firmware/wmr_sim \
+ && install -m 0644 firmware/build/avr/wmr_dob_fw.elf /opt/wmr-firmware/wmr_dob_fw.elf
+
+FROM ${PYTHON_IMAGE} AS runtime
 LABEL org.opencontainers.image.title="wmr-dob" \
       org.opencontainers.image.description="Differential-drive robot trajectory tracking with a disturbance observer: the live stack over Zenoh" \
       org.opencontainers.image.licenses="MIT"
@@ -62,3 +75,19 @@ EXPOSE 7447 7448 8080
 # `wmr router`); compose gives each service its own check on its liveliness token.
 HEALTHCHECK --interval=10s --timeout=5s --start-period=20s --retries=3 CMD ["wmr", "health", "--timeout", "3"]
 CMD ["wmr", "--help"]
+
+# The simavr variant (`--target simavr`, docker/compose.simavr.yaml): the same image plus the
+# real firmware and the harness's runtime libraries, so `wmr simulator --mcu simavr` runs the
+# Uno build instead of the Python emulator. Nothing here is compiled: the toolchain stays in
+# the firmware stage.
+FROM runtime AS simavr
+USER root
+RUN apt-get update -qq \
+ && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends libsimavr2 libelf1 >/dev/null \
+ && rm -rf /var/lib/apt/lists/*
+COPY --from=firmware /opt/wmr-firmware /opt/wmr-firmware
+ENV WMR_SIMAVR_PREBUILT=/opt/wmr-firmware
+USER wmr
+
+# The default image (no --target): the last stage, without the firmware.
+FROM runtime

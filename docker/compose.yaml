@@ -105,7 +105,7 @@ services:
     <<: *service
     profiles: [hardware]
     command: [wmr, vision, --robot, "${WMR_ROBOT:-sim}", --connect, tcp/router:7447,
-              --source, /dev/video0, --calibration, /config/camera.yaml,
+              --source, "${WMR_CAMERA_SOURCE:-/dev/video0}", --calibration, "${WMR_CAMERA_CALIBRATION:-/config/camera.yaml}",
               --marker-id, "${WMR_MARKER_ID:-0}", --marker-size, "${WMR_MARKER_SIZE:-0.1}",
               --marker-height, "${WMR_MARKER_HEIGHT:-0.12}"]
     devices: ["${WMR_CAMERA_DEVICE:-/dev/video0}:/dev/video0"]

@@ -28,6 +28,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from conftest import Tap, free_port, wait_until
 
@@ -35,6 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
 HOST_SH = DOCKER / "podman" / "host.sh"
 IMAGE = "localhost/wmr-dob:latest"
+SIMAVR_IMAGE = "localhost/wmr-dob:simavr"  # the Dockerfile's simavr target (docker/compose.simavr.yaml)
 ROBOT = "compose"  # WMR_ROBOT: not "sim", whose runs other stacks on this machine may persist
 SIM = {"router", "simulator", "camera-sim", "vision", "motor-bridge", "controller", "dashboard"}
 FIGURES_FILE = ROOT / "runs" / "compose-test" / "figures.json"
@@ -166,6 +168,7 @@ def latencies(mcap: Path) -> dict[str, float]:
 
     states: list[float] = []
     cmds: list[float] = []
+    first_use: dict[float, float] = {}  #: pose capture stamp -> the first command computed on it
     for topic, _, data in read_mcap(mcap):
         if topic == keys.key(ROBOT, "wheels/state"):
             states.append(decode(WheelState, data).stamp)
@@ -173,6 +176,8 @@ def latencies(mcap: Path) -> dict[str, float]:
             cmd = decode(WheelCommandMsg, data)
             if cmd.reason == "track":
                 cmds.append(cmd.stamp)
+                if cmd.pose_stamp > 0:
+                    first_use[cmd.pose_stamp] = min(first_use.get(cmd.pose_stamp, cmd.stamp), cmd.stamp)
     states.sort()
     answer: dict[int, float] = {}
     for t in sorted(cmds):
@@ -181,7 +186,13 @@ def latencies(mcap: Path) -> dict[str, float]:
             answer[i] = t - states[i]
     assert len(answer) > 100, f"{len(answer)} wheel states answered by a command in {mcap}"
     q = statistics.quantiles(answer.values(), n=100, method="inclusive")
-    return {"state_to_cmd_p50_ms": round(1000 * q[49], 1), "state_to_cmd_p99_ms": round(1000 * q[98], 1)}
+    # pose -> wheel command: from the camera's capture to the first command that used the pose
+    assert len(first_use) > 100, f"{len(first_use)} poses used by a command in {mcap}"
+    qp = statistics.quantiles([c - p for p, c in first_use.items()], n=100, method="inclusive")
+    return {
+        "state_to_cmd_p50_ms": round(1000 * q[49], 1), "state_to_cmd_p99_ms": round(1000 * q[98], 1),
+        "pose_to_cmd_p50_ms": round(1000 * qp[49], 1), "pose_to_cmd_p99_ms": round(1000 * qp[98], 1),
+    }  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -226,8 +237,8 @@ def pick(metrics: dict[str, Any]) -> dict[str, Any]:
 
 
 class Stack:
-    def __init__(self, host: dict[str, Any]) -> None:
-        self.project = host["project"]
+    def __init__(self, host: dict[str, Any], suffix: str = "", files: str = "compose.yaml") -> None:
+        self.project = host["project"] + suffix
         self.dashboard_port = free_port()
         self.zenoh_port = free_port()
         self.connect = f"tcp/127.0.0.1:{self.zenoh_port}"
@@ -236,6 +247,8 @@ class Stack:
             **clean,
             "DOCKER_HOST": host["socket"],
             "COMPOSE_PROFILES": "sim",
+            "COMPOSE_FILE": files,  # relative to docker/, joined by ':'
+            "WMR_SIMAVR_IMAGE": SIMAVR_IMAGE,
             "DOCKER_BUILDKIT": "0",  # never the default builder (it pulls BuildKit from a registry)
             "COMPOSE_BAKE": "false",
             "WMR_IMAGE": IMAGE,
@@ -259,6 +272,10 @@ class Stack:
         self.check("up", "-d", "--wait", "--wait-timeout", "300", "--no-build", "--pull", "never", *services,
                    timeout=330)  # fmt: skip
         return round(time.monotonic() - t, 1)
+
+    def logs(self, service: str) -> str:
+        done = self("logs", "--no-color", service)
+        return done.stdout + done.stderr
 
     def ps(self) -> dict[str, dict[str, Any]]:
         """`compose ps -a` by service: State, Health, ..."""
@@ -377,6 +394,18 @@ def driving_since(tap: Tap, t: float, t0: float) -> bool:
     return same_run and sum(abs(c.right) > 0.5 for c in cmds) > 10
 
 
+def wait_driving(tap: Tap, since: Any, t0: float, timeout: float, what: str) -> None:
+    """wait_until(driving_since(...)); on a timeout the error shows what the controller said."""
+    try:
+        wait_until(lambda: driving_since(tap, since(), t0), timeout, what)
+    except AssertionError as exc:
+        t = time.monotonic() - 3
+        said = tap.messages("controller/status", t)
+        states = [(s.state, s.reason, round(s.pose_stamp - s.t_run - t0, 3)) for s in said]
+        cmds = [(c.reason, round(c.right, 2)) for c in tap.messages("wheels/cmd", t)]
+        raise AssertionError(f"{exc}; the last 3 s: status {states[-8:]}, commands {cmds[-8:]}") from None
+
+
 def first_moving(tap: Tap, t: float) -> float:
     """When the first tracking command that turns the wheels arrived after t."""
     return min(ta for ta, c in tap.since("wheels/cmd", t) if c.reason == "track" and abs(c.right) > 0.5)
@@ -412,7 +441,7 @@ def test_a_crashed_controller_is_restarted_and_resumes_its_run(stack: Stack, ses
     tap = Tap(session, ROBOT, {"wheels/cmd": WheelCommandMsg, "controller/status": ControllerStatusMsg}, time.monotonic)
     t0 = start_run(session)
     try:
-        wait_until(lambda: driving_since(tap, time.monotonic() - 1, t0), 30, "the robot driving")
+        wait_driving(tap, lambda: time.monotonic() - 1, t0, 30, "the robot driving")
         container = stack.container("controller")
         before, _ = started_and_health(container)
         init = int(podman("inspect", "--format", "{{.State.Pid}}", container).stdout.strip())
@@ -423,7 +452,7 @@ def test_a_crashed_controller_is_restarted_and_resumes_its_run(stack: Stack, ses
             os.kill(int(pid), signal.SIGKILL)
         wait_restarted_and_healthy(container, before, 120)
         FIGURES["crash_to_healthy_s"] = round(time.monotonic() - killed, 1)
-        wait_until(lambda: driving_since(tap, killed + 0.5, t0), 120, "the run resumed, wheels moving")
+        wait_driving(tap, lambda: killed + 0.5, t0, 120, "the run resumed, wheels moving")
         FIGURES["crash_to_wheels_moving_s"] = round(first_moving(tap, killed + 0.5) - killed, 1)
     finally:
         stop_run(session)
@@ -439,7 +468,7 @@ def test_compose_kill_is_a_manual_stop_and_up_resumes_the_run(stack: Stack, sess
     tap = Tap(session, ROBOT, {"wheels/cmd": WheelCommandMsg, "controller/status": ControllerStatusMsg}, time.monotonic)
     t0 = start_run(session)
     try:
-        wait_until(lambda: driving_since(tap, time.monotonic() - 1, t0), 30, "the robot driving")
+        wait_driving(tap, lambda: time.monotonic() - 1, t0, 30, "the robot driving")
         stack.check("kill", "controller")
         poll(lambda: stack.ps()["controller"]["State"] == "exited", 30, "controller exited")
         down = time.monotonic()
@@ -448,7 +477,7 @@ def test_compose_kill_is_a_manual_stop_and_up_resumes_the_run(stack: Stack, sess
         assert not tap.messages("wheels/cmd", down + 0.5), "no command while the controller is down"
         up = time.monotonic()
         FIGURES["kill_up_to_healthy_s"] = stack.up("controller")
-        wait_until(lambda: driving_since(tap, up, t0), 120, "the run resumed, wheels moving")
+        wait_driving(tap, lambda: up, t0, 120, "the run resumed, wheels moving")
         FIGURES["kill_up_to_wheels_moving_s"] = round(first_moving(tap, up) - up, 1)
     finally:
         stop_run(session)
@@ -489,3 +518,153 @@ def test_down_v_leaves_no_container_network_or_volume(stack: Stack) -> None:
     assert stack.leftovers()["containers"]  # the stack is there to remove
     stack.check("down", "-v", "--timeout", "10", timeout=180)
     assert stack.leftovers() == {"containers": [], "networks": [], "volumes": []}
+
+
+# --- the real firmware in the stack (docker/compose.simavr.yaml) --------------------------------
+
+
+def test_the_simavr_variant_tracks_through_the_real_firmware(
+    host: dict[str, Any], outside: dict[str, Any], tmp_path: Path
+) -> None:
+    """The sim profile with compose.simavr.yaml: the simulator container runs the Uno build in
+    simavr (the image's simavr target, built here) and relays its UART to the motor-bridge
+    container over TCP. The same live circle tracks within 1.5x of the emulator path outside
+    containers. After the main stack is down, so that the two never share the cores."""
+    t = time.monotonic()
+    done = run(["bash", str(HOST_SH), "build", SIMAVR_IMAGE, "simavr"], 900, env=podman_env())
+    FIGURES["simavr_build_s"] = round(time.monotonic() - t, 1)
+    assert done.returncode == 0, f"host.sh build simavr failed:\n{done.stdout[-2000:]}\n{done.stderr[-3000:]}"
+    size = podman("image", "inspect", "--format", "{{.Size}}", SIMAVR_IMAGE)
+    FIGURES["simavr_image_size_mb"] = round(int(size.stdout.strip()) / 1e6)
+    s = Stack(host, "-simavr", "compose.yaml:compose.simavr.yaml")
+    try:
+        FIGURES["simavr_up_to_healthy_s"] = s.up()
+        assert set(s.ps()) == SIM
+        sim_log = s.logs("simulator")
+        assert "the firmware (Uno build) in simavr" in sim_log and "relayed to socket://" in sim_log, sim_log[-2000:]
+        bridge_log = s.logs("motor-bridge")
+        assert "firmware 'wmr-dob'" in bridge_log, bridge_log[-2000:]  # the real binary answered HELLO
+        real = live_run(s.connect, tmp_path / "live")
+        FIGURES["simavr"] = pick(real)
+        seen = (
+            f"real firmware in containers {1000 * real['steady_rms_error_m']:.2f} mm, emulator outside "
+            f"{1000 * outside['steady_rms_error_m']:.2f} mm; load average {os.getloadavg()[0]:.1f}"
+        )
+        print(seen)
+        assert real["pose_rate_hz"] > 10, seen
+        assert real["steady_rms_error_m"] <= 1.5 * outside["steady_rms_error_m"], seen
+    finally:
+        s.remove_everything()
+    assert s.leftovers() == {"containers": [], "networks": [], "volumes": []}
+
+
+# --- the hardware profile without the hardware (docker/compose.no-hardware.yaml) ---------------
+
+HARDWARE = {"router", "vision-camera", "motor-bridge-serial", "controller", "dashboard"}
+VIDEO_RADIUS_M = 0.8  #: the marker's circle in the video, about the floor's origin
+
+
+def camera_video(folder: Path, fps: float = 15.0, laps: int = 12, lap_s: float = 10.0) -> None:
+    """A video of the overhead camera (the simulator's renderer, 640x480) with the robot driving
+    a circle of VIDEO_RADIUS_M, and its calibration: ``laps`` laps of ``lap_s`` (one lap
+    rendered, then repeated: it closes on itself), for a session that outlasts the replay."""
+    import cv2
+
+    from services.vision.calibration_files import save_camera
+    from wmr.vision.camera import default_camera
+    from wmr.vision.render import SceneConfig, SceneRenderer
+
+    cam = default_camera(640, 480)
+    save_camera(folder / "camera.yaml", cam)
+    renderer = SceneRenderer(cam, SceneConfig(), seed=3)
+    n = round(fps * lap_s)
+    lap = []
+    for k in range(n):
+        a = 2 * 3.141592653589793 * k / n
+        pose = (VIDEO_RADIUS_M * np.cos(a), VIDEO_RADIUS_M * np.sin(a), a + np.pi / 2)
+        lap.append(cv2.cvtColor(renderer.render([pose]), cv2.COLOR_GRAY2BGR))
+    out = cv2.VideoWriter(str(folder / "camera.avi"), cv2.VideoWriter_fourcc(*"MJPG"), fps, (640, 480), isColor=True)
+    for _ in range(laps):
+        for frame in lap:
+            out.write(frame)
+    out.release()
+
+
+def test_the_hardware_profile_runs_on_a_video_and_a_host_pty(host: dict[str, Any], tmp_path: Path) -> None:
+    """The hardware profile as far as it goes without hardware: vision-camera reads a video file
+    (mounted, with its calibration) instead of /dev/video0, and motor-bridge-serial opens a pty
+    of this host, where the stand-alone MCU emulator answers, instead of /dev/ttyACM0. Every
+    container turns healthy; the video's poses reach the host; the bridge shakes hands with the
+    emulator; a run's commands reach its wheels and its feedback comes back."""
+    import zenoh
+
+    from services.common.node import ZenohSettings, zenoh_config
+    from wmr.messages import BridgeHealth, PoseMsg, WheelCommandMsg, WheelState
+
+    folder = tmp_path / "video"
+    folder.mkdir()
+    camera_video(folder)
+    os.chmod(folder, 0o755)  # the container's user reads it
+    for f in folder.iterdir():
+        os.chmod(f, 0o644)
+    emu_log = (tmp_path / "mcu.log").open("w")
+    emu = subprocess.Popen(
+        [sys.executable, "-m", "services.simulator.standalone_mcu", "--pty-link", str(tmp_path / "mcu")],
+        stdout=subprocess.PIPE, stderr=emu_log, text=True, cwd=ROOT,
+    )  # fmt: skip
+    s = None
+    try:
+        assert emu.stdout is not None
+        pty = emu.stdout.readline().strip()
+        assert pty.startswith("/dev/pts/"), pty
+        os.chmod(pty, 0o660)  # root:tty 620 as made: the group (tty, 5) reads it too
+        s = Stack(host, "-hw", "compose.yaml:compose.no-hardware.yaml")
+        s.env.update({
+            "COMPOSE_PROFILES": "hardware",
+            "WMR_VIDEO_DIR": str(folder),
+            "WMR_CAMERA_SOURCE": "/video/camera.avi",
+            "WMR_CAMERA_CALIBRATION": "/video/camera.yaml",
+            "WMR_SERIAL_DEVICE": pty,
+            "WMR_SERIAL_GROUP": str(os.stat(pty).st_gid),
+        })  # fmt: skip
+        FIGURES["hardware_up_to_healthy_s"] = s.up()
+        assert set(s.ps()) == HARDWARE
+        assert "firmware 'wmr-emu'" in s.logs("motor-bridge-serial")  # the host's emulator answered
+        session = zenoh.open(zenoh_config(ZenohSettings(mode="client", connect=(s.connect,), listen=())))
+        try:
+            tap = Tap(
+                session, ROBOT,
+                {"pose": PoseMsg, "wheels/cmd": WheelCommandMsg, "wheels/state": WheelState,
+                 "bridge/health": BridgeHealth},
+                time.monotonic,
+            )  # fmt: skip
+            t = time.monotonic()
+            wait_until(lambda: len([p for p in tap.messages("pose", t) if not p.marker_lost]) >= 30, 30,
+                       "30 poses from the video")  # fmt: skip
+            poses = [p for p in tap.messages("pose", t) if not p.marker_lost]
+            radii = [float(np.hypot(p.x, p.y)) for p in poses]
+            assert all(abs(r - VIDEO_RADIUS_M) < 0.01 for r in radii), radii  # the video's circle, to 1 cm
+            rate = (len(poses) - 1) / (poses[-1].stamp - poses[0].stamp)
+            FIGURES["hardware_video_pose_rate_hz"] = round(rate, 1)
+            assert 12 < rate < 16, rate  # the video's 15 frames/s, replayed at its own pace
+            h = tap.wait("bridge/health", lambda h: h.state == "connected", t, 20, "bridge connected")[1]
+            assert h.reconnects == 0, h
+            start_run(session)
+            try:
+                wait_until(lambda: sum(abs(c.right) > 0.5 for c in tap.messages("wheels/cmd", t)
+                                       if c.reason == "track") > 10, 30, "tracking commands")  # fmt: skip
+                # the emulator's wheels follow the set-points the bridge sent it
+                wait_until(lambda: any(abs(st.setpoint_right) > 0.5 and abs(st.right - st.setpoint_right) < 0.5
+                                       for st in tap.messages("wheels/state", t)), 30,
+                           "the emulator's wheels at the set-point")  # fmt: skip
+            finally:
+                stop_run(session)
+        finally:
+            session.close()
+    finally:
+        if s is not None:
+            s.remove_everything()
+        emu.terminate()
+        emu.wait(10)
+        emu_log.close()
+    assert s.leftovers() == {"containers": [], "networks": [], "volumes": []}

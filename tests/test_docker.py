@@ -243,6 +243,44 @@ def test_the_simulated_stack_is_what_wmr_up_runs(tmp_path: Path) -> None:
     assert "simulator" in services["motor-bridge"]["depends_on"]
 
 
+def test_the_simavr_override_changes_only_the_simulators_mcu_and_image(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """docker/compose.simavr.yaml: the sim profile with the simulator on the image's simavr
+    variant, running the real firmware (--mcu simavr) and serving it on the same TCP port."""
+    from services.common.node import load_config_file
+    from services.simulator import service as simulator
+
+    clean = {k: v for k, v in os.environ.items() if not k.startswith(("WMR_", "COMPOSE_", "DOCKER_"))}
+    r = subprocess.run(
+        [str(compose_binary()), "-f", str(COMPOSE_FILE), "-f", str(DOCKER / "compose.simavr.yaml"),
+         "--profile", "sim", "config", "--format", "json"],
+        capture_output=True, text=True, env=clean, cwd=DOCKER, timeout=60,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    both, plain = json.loads(r.stdout)["services"], project("sim")["services"]
+    assert set(both) == set(plain)
+    for name in plain:
+        if name != "simulator":
+            assert both[name] == plain[name], name
+    sim, emu = both["simulator"], plain["simulator"]
+    assert sim["image"] == "wmr-dob:simavr" and sim["build"]["target"] == "simavr"
+    argv, emu_argv = wmr_argv(sim["command"]), wmr_argv(emu["command"])
+    assert argv[argv.index("--mcu") + 1] == "simavr"
+    i = argv.index("--mcu")
+    assert argv[:i] + argv[i + 2 :] == emu_argv  # nothing else differs
+    assert {k: v for k, v in sim.items() if k not in ("image", "build", "command")} == {
+        k: v for k, v in emu.items() if k not in ("image", "build", "command")
+    }
+    # the command parses, and its config holds with the image's prebuilt firmware
+    for f in ("wmr_sim", "wmr_dob_fw.elf"):
+        (tmp_path / f).write_bytes(b"")
+    monkeypatch.setenv("WMR_SIMAVR_PREBUILT", str(tmp_path))
+    a = simulator.build_parser().parse_args([x.replace("/config/", f"{DOCKER}/config/") for x in argv[2:]])
+    cfg = simulator.config_from(a, load_config_file(a.config))
+    assert cfg.mcu == "simavr" and cfg.serial and cfg.mcu_listen == "0.0.0.0:5555"
+
+
 def test_the_services_accept_the_mounted_config_files() -> None:
     from services.common.node import load_config_file
     from services.controller import service as controller
@@ -691,7 +729,7 @@ def test_the_readme_live_campaign_runs_from_a_container() -> None:
 
     opts, service, command = readme_campaign()
     assert service in all_services() and all_services()[service].get("entrypoint") is None
-    assert "ENTRYPOINT" not in dict(stages((ROOT / "Dockerfile").read_text())[-1])  # run's command is all
+    assert not any("ENTRYPOINT" in dict(st) for st in stages((ROOT / "Dockerfile").read_text()))  # run's command is all
     assert "--rm" in opts and "--no-deps" in opts and opts.get("--user") == ["1000:1000"]
     mounts = {}
     for spec in opts["-v"]:
@@ -876,13 +914,24 @@ def test_the_image_holds_every_package_the_install_lists() -> None:
 def test_the_image_is_slim_non_root_and_healthcheck_friendly() -> None:
     dockerfile = (ROOT / "Dockerfile").read_text()
     args = dict(re.findall(r"^ARG (\w+)=(\S+)", dockerfile, re.M))
-    build, final = stages(dockerfile)
-    for stage in (build, final):
+    named = {st[0][1].split()[-1]: st for st in stages(dockerfile) if " AS " in st[0][1]}
+    assert list(named) == ["build", "firmware", "runtime", "simavr"]
+    build, final = named["build"], named["runtime"]
+    assert stages(dockerfile)[-1] == [("FROM", "runtime")]  # the default image: no firmware in it
+    for stage in (build, named["firmware"], final):
         image = stage[0][1].split()[0]
         assert re.sub(r"\$\{(\w+)\}", lambda m: args[m[1]], image) == "python:3.11-slim-bookworm"
     for k, v in build + final:
         if k == "RUN":
             assert not re.search(r"apt-get|apk |gcc|build-essential|make ", v), v
+    # The simavr variant: the firmware stage's two files and the harness's runtime libraries, no
+    # toolchain, and the same non-root user at the end.
+    simavr = named["simavr"]
+    installs = [v for k, v in simavr if k == "RUN"]
+    assert len(installs) == 1 and re.search(r"install .*libsimavr2 libelf1", installs[0])
+    assert not re.search(r"gcc|avr-libc|make ", installs[0])
+    assert [v for k, v in simavr if k == "COPY"] == ["--from=firmware /opt/wmr-firmware /opt/wmr-firmware"]
+    assert ("ENV", "WMR_SIMAVR_PREBUILT=/opt/wmr-firmware") in simavr and simavr[-1] == ("USER", "wmr")
     final_d = dict(final)
     assert final_d["USER"] not in ("root", "0") and re.search(
         rf"useradd .*--uid \"?\$\{{WMR_UID\}}\"? .*{final_d['USER']}", final_d["RUN"]

@@ -39,7 +39,7 @@ class Host:
     def __init__(self, path: str, baud: int = 115200) -> None:
         import serial
 
-        self.port = serial.Serial(path, baud, timeout=0)
+        self.port = serial.serial_for_url(path, baud, timeout=0)  # a device, or socket://HOST:PORT
         self.dec = p.Decoder()
         self.seq = 0
         self.got: list[p.Msg] = []
@@ -335,27 +335,36 @@ def test_step_response_matches_the_emulator(fw: Firmware, host: Host) -> None:
     assert abs(real.steady_error) < 0.01 and abs(emu.steady_error) < 0.01
 
 
-def test_the_simulator_drives_its_wheels_through_the_real_firmware(tmp_path: Path) -> None:
-    """``wmr simulator --serial --mcu simavr``: the firmware's PWM pins drive the simulator's motors,
-    the simulator's wheels drive the firmware's encoders, the host talks to the firmware."""
+def _free_port() -> int:
     import socket
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+        return int(s.getsockname()[1])
+
+
+@pytest.mark.parametrize("serial_port", ["pty", "tcp"])
+def test_the_simulator_drives_its_wheels_through_the_real_firmware(tmp_path: Path, serial_port: str) -> None:
+    """``wmr simulator --serial --mcu simavr``: the firmware's PWM pins drive the simulator's motors,
+    the simulator's wheels drive the firmware's encoders, the host talks to the firmware: on the
+    harness's pty (``--pty-link``), or relayed to TCP (``--mcu-listen``, the compose stack's way to a
+    bridge in another container)."""
     link = tmp_path / "sim-mcu"
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    mcu_port = _free_port()
     log = tmp_path / "sim.log"
+    where = ["--pty-link", str(link)] if serial_port == "pty" else ["--mcu-listen", f"127.0.0.1:{mcu_port}"]
     with log.open("w") as out:
         argv = [PY, "-m", "cli", "simulator", "--robot", "fwsim", "--mode", "peer", "--listen", endpoint,
-                "--connect", endpoint, "--serial", "--mcu", "simavr", "--pty-link", str(link)]  # fmt: skip
+                "--connect", endpoint, "--serial", "--mcu", "simavr", *where]  # fmt: skip
         proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT)
     try:
         end = time.monotonic() + WAIT
-        while not link.exists() and proc.poll() is None and time.monotonic() < end:
+        ready = link.exists if serial_port == "pty" else lambda: "relayed to socket://" in log.read_text()
+        while not ready() and proc.poll() is None and time.monotonic() < end:
             time.sleep(0.05)
-        assert link.exists(), log.read_text()
-        host = Host(str(link))
+        assert ready(), log.read_text()
+        host = Host(str(link) if serial_port == "pty" else f"socket://127.0.0.1:{mcu_port}")
         try:
             assert host.hello().firmware == b"wmr-dob\x00"
             host.send(p.SetGains(GAINS[0], GAINS[1], 0.0, 12.0, 10.0))

@@ -4,11 +4,15 @@ on the wall clock (services/simulator/{camera,failsafe,plant}.py)."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
+
+import pytest
 
 from services.simulator.camera import NEVER, CameraModel
 from services.simulator.config import SimulatorConfig
 from services.simulator.failsafe import CommandFailsafe
 from services.simulator.plant import WallClockPlant
+from wmr.errors import ConfigError
 from wmr.messages import PoseMsg
 from wmr.model import initial_state
 from wmr.params import RobotParams
@@ -61,3 +65,22 @@ def test_plant_follows_the_set_points_and_skips_ahead_after_a_stall() -> None:
     assert target == plant.step and plant.skipped_s > 4.0
     plant.set_payload(3.0)
     assert plant.total_payload == 3.0
+
+
+def test_a_prebuilt_firmware_is_used_where_the_toolchain_is_missing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """$WMR_SIMAVR_PREBUILT (the image's simavr variant) names the harness and the .elf; a folder
+    without them is an error that names the variable and the missing file."""
+    from services.simulator import simavr
+
+    monkeypatch.setenv(simavr.PREBUILT_ENV, str(tmp_path))
+    with pytest.raises(ConfigError, match=r"WMR_SIMAVR_PREBUILT=.*: no wmr_sim there"):
+        simavr.prebuilt()
+    for f in ("wmr_sim", "wmr_dob_fw.elf"):
+        (tmp_path / f).write_bytes(b"")
+    assert simavr.prebuilt() == (tmp_path / "wmr_sim", tmp_path / "wmr_dob_fw.elf")
+    assert simavr.missing_tools() == ""
+    assert simavr.build.__wrapped__() == simavr.prebuilt()  # nothing built
+    monkeypatch.delenv(simavr.PREBUILT_ENV)
+    assert simavr.prebuilt() is None

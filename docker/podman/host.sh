@@ -4,7 +4,9 @@
 #
 #   docker/podman/host.sh install            # Debian packages (as root; nothing if all there)
 #   docker/podman/host.sh base               # localhost/wmr-python:bookworm, from Debian's packages
-#   docker/podman/host.sh build [TAG]        # the project image (default localhost/wmr-dob:latest)
+#   docker/podman/host.sh build [TAG [TARGET]]  # the project image (default localhost/wmr-dob:latest;
+#                                            # TARGET simavr: the real-firmware variant, e.g.
+#                                            # host.sh build localhost/wmr-dob:simavr simavr)
 #   docker/podman/host.sh start DIR [PROJECT]  # API socket DIR/podman.sock + the health-check loop
 #   docker/podman/host.sh stop DIR           # stops what `start DIR` started
 #   docker/podman/host.sh mirror             # the Debian mirror apt uses here
@@ -102,7 +104,8 @@ pip_setting() {
 }
 
 cmd_build() {
-  local tag="${1:-localhost/wmr-dob:latest}" args=() ca index extra
+  local tag="${1:-localhost/wmr-dob:latest}" target="${2:-}" args=() ca index extra
+  [ -z "$target" ] || args+=(--target "$target")
   podman image exists "$PYTHON_IMAGE" || die "$PYTHON_IMAGE is missing: run '$0 base' first"
   ca="${PIP_CERT:-$(python3 -m pip config list 2>/dev/null | sed -n "s/^[a-z_:]*\.cert='\(.*\)'\$/\1/p" | tail -n 1)}"
   [ -n "$ca" ] || ca="${REQUESTS_CA_BUNDLE:-${SSL_CERT_FILE:-}}"

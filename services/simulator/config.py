@@ -101,7 +101,7 @@ class SimulatorConfig:
     def _check_serial(self) -> None:
         if self.mcu_listen:
             if not self.serial:
-                raise ConfigError("mcu_listen needs serial (--serial): it serves the emulated MCU's port")
+                raise ConfigError("mcu_listen needs serial (--serial): it serves the MCU's serial port")
             if self.pty_link:
                 raise ConfigError("give pty_link or mcu_listen, not both: the MCU has one serial port")
             try:
@@ -113,8 +113,6 @@ class SimulatorConfig:
         if self.mcu == "simavr":
             if not self.serial:
                 raise ConfigError("mcu simavr needs serial (--serial): the firmware drives the wheels")
-            if self.mcu_listen:
-                raise ConfigError("mcu simavr serves its UART on a pty: give pty_link, not mcu_listen")
             from services.simulator.simavr import missing_tools
 
             if missing_tools():

@@ -8,7 +8,8 @@ Two MCUs can be hosted:
   ``--mcu-listen HOST:PORT`` for a bridge in another container or machine
   (``wmr motor-bridge --port socket://HOST:PORT``);
 * ``mcu = "simavr"``: the Uno build of firmware/wmr_dob_fw in simavr
-  (:class:`services.simulator.simavr.SimavrLink`), which serves its UART on its own pty.
+  (:class:`services.simulator.simavr.SimavrLink`), which serves its UART on its own pty; with
+  ``--mcu-listen`` the simulator relays that pty to TCP (:class:`PtyRelay`), as for the emulator.
 
 Either one runs at the PI rate inside the plant's loop: at each of its PID periods the encoders
 count the plant's wheel angles and the MCU's voltages are held on the motors
@@ -25,7 +26,7 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
-from services.simulator.serial_ports import PtyPort, TcpPort
+from services.simulator.serial_ports import PtyPort, PtyRelay, TcpPort
 from services.simulator.simavr import SimavrLink
 from wmr.errors import ConfigError
 from wmr.mcu import Encoders, McuConfig, McuEmulator
@@ -49,11 +50,18 @@ class McuHost:
         self.next_step = 0  #: the physics step of the next PID period
         self.simavr: SimavrLink | None = None  #: the real firmware in simavr (mcu = "simavr")
         self.port: PtyPort | TcpPort | None = None
+        self.relay: PtyRelay | None = None  #: simavr's pty relayed to TCP (mcu_listen)
         self.encoders: Encoders | None = None
         self.mcu: McuEmulator | SimavrLink
         if cfg.mcu == "simavr":
             self.simavr = self.mcu = SimavrLink(cfg.pty_link or None)
             path = self.simavr.start()
+            if cfg.mcu_listen:  # its pty relayed to TCP, for a bridge in another container
+                self.port = self._listen(cfg.mcu_listen, cfg.mcu_baud)
+                self.relay = PtyRelay(path, self.port, cfg.mcu_baud)
+                log.info("the firmware (Uno build) in simavr on %s, relayed to %s (TCP: wmr motor-bridge "
+                         "--port %s)", path, self.port.path, self.port.path)  # fmt: skip
+                return
             log.info("the firmware (Uno build) in simavr on %s%s at 115200 baud", path,
                      f" (link {cfg.pty_link})" if cfg.pty_link else "")  # fmt: skip
             return
@@ -68,17 +76,22 @@ class McuHost:
         )  # fmt: skip
         self.encoders = Encoders(cfg.mcu_ticks_per_rev)
         if cfg.mcu_listen:
-            self.port = TcpPort(cfg.mcu_listen, cfg.mcu_baud)
-            try:
-                path = self.port.open()
-            except OSError as exc:
-                raise ConfigError(f"mcu_listen: cannot listen on {cfg.mcu_listen}: {exc.strerror or exc}") from None
-            log.info("emulated MCU on %s (TCP: wmr motor-bridge --port %s)", path, path)
+            self.port = self._listen(cfg.mcu_listen, cfg.mcu_baud)
+            log.info("emulated MCU on %s (TCP: wmr motor-bridge --port %s)", self.port.path, self.port.path)
             return
         self.port = PtyPort(cfg.pty_link or None, cfg.mcu_baud)
         path = self.port.open()
         log.info("emulated MCU on %s%s at %d baud", path, f" (link {cfg.pty_link})" if cfg.pty_link else "",
                  cfg.mcu_baud)  # fmt: skip
+
+    @staticmethod
+    def _listen(address: str, baud: int) -> TcpPort:
+        port = TcpPort(address, baud)
+        try:
+            port.open()
+        except OSError as exc:
+            raise ConfigError(f"mcu_listen: cannot listen on {address}: {exc.strerror or exc}") from None
+        return port
 
     def restart(self, old: PlantState | None) -> None:
         """The plant restarted (from ``old``): the MCU lives on, its encoder counts carry on from
@@ -94,7 +107,9 @@ class McuHost:
         """The host's bytes, at the MCU's present (the simavr firmware reads its own pty)."""
         if self.port is not None:
             data = self.port.read()
-            if data:
+            if data and self.relay is not None:
+                self.relay.to_device(data)
+            elif data:
                 self.mcu.receive(data)
 
     def step(self, step: int) -> None:
@@ -116,6 +131,8 @@ class McuHost:
             data = self.mcu.take_output()
             if self.port is not None:
                 self.port.write(data)
+        if self.relay is not None:
+            self.relay.to_host()
         if self.simavr is not None:
             self.simavr.flush()
 
@@ -128,6 +145,8 @@ class McuHost:
             self.port.watch(asyncio.get_running_loop(), callback)
         else:
             self.port.unwatch()
+        if self.relay is not None:
+            self.relay.watch(asyncio.get_running_loop() if on else None)
 
     async def unplug(self, seconds: float, callback: Callable[[], None]) -> CommandReply:
         """Close the port for ``seconds`` (the host sees a cable pulled), then open it again."""
@@ -154,6 +173,8 @@ class McuHost:
         if self.port is not None:
             self.watch(False)
             self.port.close()
+        if self.relay is not None:
+            self.relay.close()
         if self.simavr is not None:
             st = self.simavr.stop()
             log.info("%s", st.line if st else f"the simavr harness ended: {self.simavr.mcu.stderr[-500:]}")

@@ -296,3 +296,58 @@ def _peer(addr: object) -> str:
 def garble(data: bytes) -> bytes:
     """Bytes as a UART at the wrong baud rate samples them: unrelated values (a fixed scramble)."""
     return bytes(((b * 167) ^ 0x5A) & 0xFF for b in data)
+
+
+class PtyRelay:
+    """A serial device opened as its host would (raw, at ``baud``) and relayed to a :class:`TcpPort`.
+
+    For the simavr MCU, whose harness serves the firmware's UART on a pty of its own: with
+    ``--mcu-listen`` a bridge in another container reaches it over TCP. Bytes from the TCP host
+    go to the device in :meth:`to_device`; the device's bytes go to the host as soon as the event
+    loop sees them (:meth:`watch`), and in :meth:`to_host` otherwise.
+    """
+
+    def __init__(self, device: str, port: TcpPort, baud: int = p.DEFAULT_BAUD) -> None:
+        self.device, self.port = device, port
+        self.fd = os.open(device, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        tty.setraw(self.fd)
+        attrs = termios.tcgetattr(self.fd)
+        attrs[4] = attrs[5] = BAUD_CONSTANTS[baud]  # the harness checks the host's baud rate
+        termios.tcsetattr(self.fd, termios.TCSANOW, attrs)
+        self._loop: asyncio.AbstractEventLoop | None = None
+
+    def to_device(self, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            try:
+                n = os.write(self.fd, view)
+            except BlockingIOError:  # the harness reads at the UART's pace; a full pty drops the rest
+                log.warning("simavr MCU: %d bytes from the host dropped, its pty is full", len(view))
+                return
+            view = view[n:]
+
+    def to_host(self) -> None:
+        while True:
+            try:
+                data = os.read(self.fd, 4096)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:  # EIO: the harness closed its side
+                if exc.errno != errno.EIO:
+                    raise
+                return
+            if not data:
+                return
+            self.port.write(data)
+
+    def watch(self, loop: asyncio.AbstractEventLoop | None) -> None:
+        if self._loop is not None:
+            self._loop.remove_reader(self.fd)
+        self._loop = loop
+        if loop is not None:
+            loop.add_reader(self.fd, self.to_host)
+
+    def close(self) -> None:
+        self.watch(None)
+        with contextlib.suppress(OSError):
+            os.close(self.fd)

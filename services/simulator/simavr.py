@@ -34,13 +34,33 @@ from wmr.params import MotorParams, RobotParams, wheel_inertia
 FIRMWARE_DIR = Path(__file__).resolve().parents[2] / "firmware"
 HARNESS = FIRMWARE_DIR / "build" / "wmr_sim"
 ELF = FIRMWARE_DIR / "build" / "avr" / "wmr_dob_fw.elf"
+#: A directory holding a prebuilt harness and .elf (``wmr_sim`` and ``wmr_dob_fw.elf``), for a
+#: machine without the toolchain: the image's simavr variant sets it (see the Dockerfile).
+PREBUILT_ENV = "WMR_SIMAVR_PREBUILT"
 #: What the harness needs: the AVR toolchain and Arduino core for the .elf, simavr for the rest.
 ARDUINO_CORE = Path("/usr/share/arduino/hardware/arduino/avr/cores")
 SIMAVR_HEADER = Path("/usr/include/simavr/sim_avr.h")
 
 
+def prebuilt() -> tuple[Path, Path] | None:
+    """The harness and .elf of ``$WMR_SIMAVR_PREBUILT`` (None when it is not set).
+
+    ConfigError when it is set and either file is missing: the variable names the problem."""
+    where = os.environ.get(PREBUILT_ENV, "")
+    if not where:
+        return None
+    harness, elf = Path(where) / "wmr_sim", Path(where) / "wmr_dob_fw.elf"
+    for f in (harness, elf):
+        if not f.is_file():
+            raise ConfigError(f"{PREBUILT_ENV}={where}: no {f.name} there (the harness and the Uno .elf)")
+    return harness, elf
+
+
 def missing_tools() -> str:
-    """Why the harness cannot be built here ("" if it can): the Debian packages to install."""
+    """Why the harness cannot be built here ("" if it can, or a prebuilt one is given): the
+    Debian packages to install."""
+    if prebuilt() is not None:
+        return ""
     need = []
     if shutil.which("avr-gcc") is None or not ARDUINO_CORE.is_dir():
         need.append("gcc-avr avr-libc arduino-core-avr")
@@ -53,7 +73,12 @@ def missing_tools() -> str:
 
 @functools.cache
 def build() -> tuple[Path, Path]:
-    """``make -C firmware sim`` (the .elf and the harness, if out of date); their paths."""
+    """``make -C firmware sim`` (the .elf and the harness, if out of date); their paths.
+
+    With ``$WMR_SIMAVR_PREBUILT`` set, the prebuilt pair instead (nothing is built)."""
+    given = prebuilt()
+    if given is not None:
+        return given
     why = missing_tools()
     if why:
         raise ConfigError(f"the simavr MCU needs the AVR toolchain and simavr: {why}")

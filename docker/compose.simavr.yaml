@@ -1,0 +1,20 @@
+# The simulated stack with the real firmware: the simulator runs the Uno build of
+# firmware/wmr_dob_fw in simavr (the image's simavr variant, Dockerfile target "simavr") instead
+# of the Python emulator, and serves its UART on TCP for the motor-bridge container.
+#
+#   cd docker
+#   docker compose -f compose.yaml -f compose.simavr.yaml up -d --build
+#   (or COMPOSE_FILE=compose.yaml:compose.simavr.yaml in .env)
+#
+# Everything else is compose.yaml's sim profile. The simulated MCU takes about a fifth of a core
+# at real time (firmware/README.md); on a starved machine its UART falls behind real time.
+services:
+  simulator:
+    image: ${WMR_SIMAVR_IMAGE:-wmr-dob:simavr}
+    build:
+      context: ..
+      dockerfile: Dockerfile
+      target: simavr
+    command: [wmr, simulator, --robot, "${WMR_ROBOT:-sim}", --connect, tcp/router:7447,
+              --serial, --mcu, simavr, --mcu-listen, "0.0.0.0:5555", --pose-hz, "0",
+              --config, /config/simulator.toml]
