@@ -1,81 +1,134 @@
 """The Charts panel: what each uPlot chart shows (:data:`CHART_SPECS`) and how it is made.
 
-Every chart's x is seconds relative to now (<= 0) over the window chosen on the page; the data
-come from :meth:`dashboard.state.DashboardState.charts`, one entry per key of the specs, in the
+Every chart's x is seconds before now (<= 0) over the window chosen on the page; the data come
+from :meth:`dashboard.state.DashboardState.charts`, one entry per key of the specs, in the
 order of the series.
+
+Read right the first time: every series has its own colour (uPlot's legend shows a swatch of
+the colour only, never the dash, so a true value drawn dashed beside its estimate gets a
+lighter shade of the estimate's colour and says "dashed" in its label), every axis names its
+unit, the camera's latency has its own axis on the right, and each y scale spans at least a
+soft range (:attr:`ChartSpec.soft`) so that a flat or tiny signal still gets a few ticks
+rather than a single ``0``. The y axes are wide enough for a signed label (``-0.025``) and the
+charts have headroom for the top tick's label.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 BLUE, ORANGE, GREEN, PURPLE = "#1c7ed6", "#f76707", "#2f9e44", "#ae3ec9"
+LIGHT_BLUE, LIGHT_ORANGE = "#74c0fc", "#ffa94d"  #: the true values beside BLUE and ORANGE estimates
 DASHED = [4, 4]  #: a true value, drawn dashed next to its estimate
+Y_AXIS_PX = 64  #: room for "-0.0025" at the axis font
+PADDING = (14, 8, 0, 0)  #: px top, right, bottom, left: the top tick's label is not clipped
 
 
-def series(label: str, colour: str, dash: list[int] | None = None) -> dict[str, Any]:
-    s: dict[str, Any] = {"label": label, "stroke": colour, "width": 1.5, "spanGaps": False}
+def series(label: str, colour: str, dash: list[int] | None = None, scale: str = "y") -> dict[str, Any]:
+    s: dict[str, Any] = {"label": label, "stroke": colour, "width": 1.5, "spanGaps": False, "scale": scale}
     if dash:
         s["dash"] = dash
     return s
 
 
-#: chart key -> (title, series after t)
-CHART_SPECS: dict[str, tuple[str, tuple[dict[str, Any], ...]]] = {
-    "error": ("tracking error e (mm)", (series("e1", BLUE), series("e2", ORANGE))),
-    "disturbance": (
-        "disturbance: estimate and true (m/s)",
-        (
-            series("dhat1", BLUE),
-            series("dhat2", ORANGE),
-            series("d1 true", BLUE, DASHED),
-            series("d2 true", ORANGE, DASHED),
-        ),
+def truth(label: str, colour: str) -> dict[str, Any]:
+    return series(f"{label} (dashed)", colour, DASHED)
+
+
+@dataclass(frozen=True)
+class ChartSpec:
+    title: str
+    unit: str  #: the left y axis
+    lines: tuple[dict[str, Any], ...]
+    soft: float  #: the y scale spans at least -soft..soft (0..soft for a scale that is never negative)
+    right_unit: str = ""  #: a second y axis on the right, for the series with scale "right"
+    right_soft: float = 0.0
+    nonnegative: bool = False
+
+
+#: chart key -> what it shows
+CHART_SPECS: dict[str, ChartSpec] = {
+    "error": ChartSpec("tracking error e", "mm", (series("e1", BLUE), series("e2", ORANGE)), soft=0.5),
+    "disturbance": ChartSpec(
+        "disturbance: estimate and true",
+        "m/s",
+        (series("dhat1", BLUE), series("dhat2", ORANGE), truth("d1 true", LIGHT_BLUE), truth("d2 true", LIGHT_ORANGE)),
+        soft=0.01,
     ),
-    "wheels": (
-        "wheel speeds (rad/s)",
-        (
-            series("R cmd", BLUE),
-            series("L cmd", ORANGE),
-            series("R meas", BLUE, DASHED),
-            series("L meas", ORANGE, DASHED),
-        ),
+    "wheels": ChartSpec(
+        "wheel speeds: command and measured",
+        "rad/s",
+        (series("R cmd", BLUE), series("L cmd", ORANGE), truth("R meas", LIGHT_BLUE), truth("L meas", LIGHT_ORANGE)),
+        soft=1.0,
     ),
-    "timing": ("camera: pose rate (Hz) and latency (ms)", (series("pose rate", GREEN), series("latency", PURPLE))),
-    "slip": (
-        "slip: estimated and true (m/s)",
-        (
-            series("speed", BLUE),
-            series("lateral", ORANGE),
-            series("speed true", BLUE, DASHED),
-            series("lateral true", ORANGE, DASHED),
-        ),
+    "timing": ChartSpec(
+        "camera: pose rate and latency",
+        "Hz",
+        (series("pose rate (Hz)", GREEN), series("latency (ms, right)", PURPLE, scale="right")),
+        soft=35.0,
+        right_unit="ms",
+        right_soft=50.0,
+        nonnegative=True,
+    ),
+    "slip": ChartSpec(
+        "slip: estimated and true",
+        "m/s",
+        (series("speed", BLUE), series("lateral", ORANGE), truth("speed true", LIGHT_BLUE),
+         truth("lateral true", LIGHT_ORANGE)),  # fmt: skip
+        soft=0.01,
     ),
 }
 
 
-def scales(window: float) -> dict[str, Any]:
-    """The x range of a chart showing the last ``window`` seconds."""
-    return {"x": {"time": False, "range": (-window, 0.0)}}
+def _soft_range(soft: float, nonnegative: bool) -> dict[str, Any]:
+    """uPlot's range config: padded around the data, and at least the soft limits."""
+    low = 0.0 if nonnegative else -soft
+    return {"min": {"pad": 0.1, "soft": low, "mode": 1}, "max": {"pad": 0.1, "soft": soft, "mode": 1}}
+
+
+def scales(window: float, spec: ChartSpec | None = None) -> dict[str, Any]:
+    """The x range of a chart showing the last ``window`` seconds, and its y scales."""
+    out: dict[str, Any] = {"x": {"time": False, "range": (-window, 0.0)}}
+    if spec is not None:
+        out["y"] = {"range": _soft_range(spec.soft, spec.nonnegative)}
+        if spec.right_unit:
+            out["right"] = {"range": _soft_range(spec.right_soft, True)}
+    return out
+
+
+def axes(spec: ChartSpec) -> tuple[dict[str, Any], ...]:
+    out: list[dict[str, Any]] = [
+        {"scale": "x", "label": "s before now", "labelSize": 18},
+        {"scale": "y", "label": spec.unit, "size": Y_AXIS_PX, "labelSize": 18},
+    ]
+    if spec.right_unit:
+        out.append({"scale": "right", "side": 1, "label": spec.right_unit, "size": Y_AXIS_PX, "labelSize": 18,
+                    "grid": {"show": False}})  # fmt: skip
+    return tuple(out)
 
 
 def build_charts(gui: Any, window: float) -> dict[str, Any]:
     """One uPlot per spec on ``gui`` (inside the Charts tab), by key."""
     x = np.zeros(1)
     first = np.zeros(1)  # a first frame of zeros (uPlot cannot scale a NaN), replaced at once
-    common: dict[str, Any] = {
-        "scales": scales(window),
-        "height": 132,
-        "legend": {"show": True, "live": False},
-        "cursor": {"show": False},
-    }
     out = {}
-    for key, (title, lines) in CHART_SPECS.items():
-        data = (x, *([first] * len(lines)))
-        out[key] = gui.add_uplot(data, ({"label": "t (s)"}, *lines), title=title, **common)
+    for key, spec in CHART_SPECS.items():
+        data = (x, *([first] * len(spec.lines)))
+        out[key] = gui.add_uplot(
+            data,
+            ({"label": "t (s)"}, *spec.lines),
+            title=f"{spec.title} ({spec.unit}{', ' + spec.right_unit if spec.right_unit else ''})",
+            scales=scales(window, spec),
+            axes=axes(spec),
+            padding=PADDING,
+            height=150,
+            legend={"show": True, "live": False},
+            cursor={"show": False},
+        )
     return out
 
 
-__all__ = ["CHART_SPECS", "build_charts", "scales", "series"]
+__all__ = ["CHART_SPECS", "ChartSpec", "axes", "build_charts", "scales", "series"]

@@ -12,7 +12,7 @@ import time
 from typing import Any
 
 from dashboard.callbacks import Callbacks
-from dashboard.charts import scales
+from dashboard.charts import CHART_SPECS, scales
 from dashboard.page_text import health_text, load_text, status_text
 from dashboard.scene import Scene
 from dashboard.service import Dashboard
@@ -63,12 +63,13 @@ class Ui(Widgets):
             self.status_html.content = status_text(self.state, now, self.frame)
             for key, handle in self.charts.items():
                 if window != self.shown_window:
-                    handle.scales = scales(window)
+                    handle.scales = scales(window, CHART_SPECS[key])
                 handle.data = data[key]
             self.shown_window = window
+            # for tests and scripts that count frames: nothing an operator reads
             self.counter_html.content = (
-                f'<div id="wmr-frame" data-frame="{self.frame}" style="font-size:11px;color:#868e96">'
-                f"frame {self.frame}, {len(self.server.get_clients())} client(s), window {window:g} s</div>"
+                f'<div id="wmr-frame" data-frame="{self.frame}" data-clients="{len(self.server.get_clients())}" '
+                f'data-window="{window:g}" hidden></div>'
             )
             if self.frame % 3 == 0:
                 self.health_html.content = health_text(self.state, now, self.rejected())

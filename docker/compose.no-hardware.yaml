@@ -17,7 +17,7 @@ services:
     devices: !reset []
     group_add: !reset []
     volumes:
-      - ${WMR_VIDEO_DIR:?WMR_VIDEO_DIR: the host folder with the video and its camera.yaml}:/video:ro
+      - ${WMR_VIDEO_DIR:?set WMR_VIDEO_DIR to the host folder with the video and its camera.yaml}:/video:ro
 
   motor-bridge-serial:
     devices: !reset []
@@ -26,4 +26,4 @@ services:
       # host's devpts, and the kernel opens a pty's slave only through its devpts (EIO). The host's
       # own node, bind-mounted, opens; pty slaves (major 136) are in the runtime's default device
       # rules. A USB serial port (/dev/ttyACM0) is an ordinary device: compose.yaml's `devices`.
-      - ${WMR_SERIAL_DEVICE:?WMR_SERIAL_DEVICE: the pty of the MCU emulator, /dev/pts/N}:/dev/ttyACM0
+      - ${WMR_SERIAL_DEVICE:?set WMR_SERIAL_DEVICE to the pty of the MCU emulator}:/dev/ttyACM0

@@ -18,3 +18,11 @@ services:
     command: [wmr, simulator, --robot, "${WMR_ROBOT:-sim}", --connect, tcp/router:7447,
               --serial, --mcu, simavr, --mcu-listen, "0.0.0.0:5555", --pose-hz, "0",
               --config, /config/simulator.toml]
+
+  motor-bridge:
+    environment:
+      # The firmware boots with its own PI gains, made for the real motors: the bridge sends the
+      # simulated motors' design after each connect (services.common.stack.SIM_GAINS, as
+      # `wmr up --mcu simavr` does; the Python emulator starts with them already).
+      WMR_BRIDGE_KP: "0.7780466275123253"
+      WMR_BRIDGE_KI: "44.045"

@@ -237,8 +237,8 @@ def pick(metrics: dict[str, Any]) -> dict[str, Any]:
 
 
 class Stack:
-    def __init__(self, host: dict[str, Any], suffix: str = "", files: str = "compose.yaml") -> None:
-        self.project = host["project"] + suffix
+    def __init__(self, host: dict[str, Any], files: str = "compose.yaml") -> None:
+        self.project = host["project"]
         self.dashboard_port = free_port()
         self.zenoh_port = free_port()
         self.connect = f"tcp/127.0.0.1:{self.zenoh_port}"
@@ -536,7 +536,8 @@ def test_the_simavr_variant_tracks_through_the_real_firmware(
     assert done.returncode == 0, f"host.sh build simavr failed:\n{done.stdout[-2000:]}\n{done.stderr[-3000:]}"
     size = podman("image", "inspect", "--format", "{{.Size}}", SIMAVR_IMAGE)
     FIGURES["simavr_image_size_mb"] = round(int(size.stdout.strip()) / 1e6)
-    s = Stack(host, "-simavr", "compose.yaml:compose.simavr.yaml")
+    # the main stack's project name (it is down by now): host.sh's health-check loop watches it
+    s = Stack(host, files="compose.yaml:compose.simavr.yaml")
     try:
         FIGURES["simavr_up_to_healthy_s"] = s.up()
         assert set(s.ps()) == SIM
@@ -618,7 +619,7 @@ def test_the_hardware_profile_runs_on_a_video_and_a_host_pty(host: dict[str, Any
         pty = emu.stdout.readline().strip()
         assert pty.startswith("/dev/pts/"), pty
         os.chmod(pty, 0o660)  # root:tty 620 as made: the group (tty, 5) reads it too
-        s = Stack(host, "-hw", "compose.yaml:compose.no-hardware.yaml")
+        s = Stack(host, files="compose.yaml:compose.no-hardware.yaml")  # the project host.sh watches
         s.env.update({
             "COMPOSE_PROFILES": "hardware",
             "WMR_VIDEO_DIR": str(folder),

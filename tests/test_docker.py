@@ -261,8 +261,15 @@ def test_the_simavr_override_changes_only_the_simulators_mcu_and_image(
     both, plain = json.loads(r.stdout)["services"], project("sim")["services"]
     assert set(both) == set(plain)
     for name in plain:
-        if name != "simulator":
+        if name not in ("simulator", "motor-bridge"):
             assert both[name] == plain[name], name
+    # the bridge sends the simulated motors' PI design to the firmware, as `wmr up --mcu simavr`
+    from services.common.stack import SIM_GAINS
+
+    env = both["motor-bridge"]["environment"]
+    assert float(env.pop("WMR_BRIDGE_KP")) == pytest.approx(SIM_GAINS[0], rel=1e-9)
+    assert float(env.pop("WMR_BRIDGE_KI")) == pytest.approx(SIM_GAINS[1], rel=1e-9)
+    assert both["motor-bridge"] == plain["motor-bridge"]
     sim, emu = both["simulator"], plain["simulator"]
     assert sim["image"] == "wmr-dob:simavr" and sim["build"]["target"] == "simavr"
     argv, emu_argv = wmr_argv(sim["command"]), wmr_argv(emu["command"])
@@ -279,6 +286,32 @@ def test_the_simavr_override_changes_only_the_simulators_mcu_and_image(
     a = simulator.build_parser().parse_args([x.replace("/config/", f"{DOCKER}/config/") for x in argv[2:]])
     cfg = simulator.config_from(a, load_config_file(a.config))
     assert cfg.mcu == "simavr" and cfg.serial and cfg.mcu_listen == "0.0.0.0:5555"
+
+
+def test_the_no_hardware_override_swaps_the_devices_for_a_video_and_a_pty() -> None:
+    """docker/compose.no-hardware.yaml: the hardware profile with no device passed in; the video
+    folder and the host's pty bind-mounted where the profile's commands look; a missing
+    variable is an error that names it."""
+    clean = {k: v for k, v in os.environ.items() if not k.startswith(("WMR_", "COMPOSE_", "DOCKER_"))}
+    files = ["-f", str(COMPOSE_FILE), "-f", str(DOCKER / "compose.no-hardware.yaml"), "--profile", "hardware"]
+    env = {**clean, "WMR_VIDEO_DIR": "/srv/run", "WMR_SERIAL_DEVICE": "/dev/pts/7",
+           "WMR_CAMERA_SOURCE": "/video/run.avi", "WMR_CAMERA_CALIBRATION": "/video/camera.yaml"}  # fmt: skip
+    r = subprocess.run([str(compose_binary()), *files, "config", "--format", "json"],
+                       capture_output=True, text=True, env=env, cwd=DOCKER, timeout=60)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    svc = json.loads(r.stdout)["services"]
+    camera, bridge = svc["vision-camera"], svc["motor-bridge-serial"]
+    assert "devices" not in camera and "devices" not in bridge and "group_add" not in camera
+    assert {(v["source"], v["target"]) for v in camera["volumes"]} >= {("/srv/run", "/video")}
+    assert {(v["source"], v["target"]) for v in bridge["volumes"]} >= {("/dev/pts/7", "/dev/ttyACM0")}
+    argv = wmr_argv(camera["command"])
+    assert argv[argv.index("--source") + 1] == "/video/run.avi"
+    assert argv[argv.index("--calibration") + 1] == "/video/camera.yaml"
+    assert wmr_argv(bridge["command"]) == wmr_argv(project("hardware")["services"]["motor-bridge-serial"]["command"])
+    for missing in ("WMR_VIDEO_DIR", "WMR_SERIAL_DEVICE"):
+        r = subprocess.run([str(compose_binary()), *files, "config", "-q"], capture_output=True, text=True,
+                           env={k: v for k, v in env.items() if k != missing}, cwd=DOCKER, timeout=60)  # fmt: skip
+        assert r.returncode != 0 and f"set {missing} to" in r.stderr, r.stderr
 
 
 def test_the_services_accept_the_mounted_config_files() -> None:
