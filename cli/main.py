@@ -391,6 +391,20 @@ def cmd_paper_figures(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_compare(a: argparse.Namespace) -> int:
+    from wmr.compare import compare_table, find_runs, load_run, write_compare
+
+    folders = find_runs([Path(p) for p in a.runs])
+    if len(folders) < 2:
+        raise ConfigError(f"compare needs two runs or more, found {len(folders)}: {', '.join(map(str, folders))}")
+    runs = [load_run(f) for f in folders]
+    print(compare_table(runs))
+    if a.out:
+        write_compare(runs, Path(a.out), a.title)
+        print(f"wrote {a.out}")
+    return 0
+
+
 #: Commands that belong to service processes: ``wmr NAME ARGS`` runs ``MODULE.main(ARGS)``.
 DELEGATED: dict[str, tuple[str, str]] = {
     "simulator": ("services.simulator.service", "run the real-time simulated robot (plant, motors, camera pose)"),
@@ -584,6 +598,20 @@ def build_parser() -> argparse.ArgumentParser:
     pf.add_argument("runs", help="the campaign's output folder (wmr campaign run experiments/paper.toml --out DIR)")
     pf.add_argument("--out", required=True, help="folder for fig08.png ... fig37.png")
     pf.set_defaults(func=cmd_paper_figures)
+
+    cp = sub.add_parser(
+        "compare",
+        help="overlay runs: |e| against time and per-loop RMS (offline, live, load tests, campaigns)",
+        description="Runs side by side: a table of steady and per-loop RMS error, and with --out a figure "
+        "with |e| against time overlaid and the per-loop RMS bars. A folder of runs (a campaign's, the "
+        "dashboard's results folder) stands for every run in it.",
+        epilog="example:\n  wmr compare runs/dob runs/kanayama --out compare.png",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    cp.add_argument("runs", nargs="+", metavar="RUN_DIR", help="run folders (metrics.json + timeseries.csv)")
+    cp.add_argument("--out", help="write the figure here (PNG)")
+    cp.add_argument("--title", default="", help="the figure's title (default: N runs compared)")
+    cp.set_defaults(func=cmd_compare)
 
     for name, (_, text) in DELEGATED.items():
         sub.add_parser(name, help=text, add_help=False)

@@ -15,7 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from dashboard.load_test import LoadTestRequest
+from dashboard.load_test import INITIAL_OFFSET, LoadTestRequest
 from dashboard.service import Dashboard
 from dashboard.widgets import Widgets
 from wmr.errors import ConfigError
@@ -56,13 +56,29 @@ class Callbacks:
         u.load_btn.on_click(command(self.load_test))
         u.apply_payload.on_click(command(lambda c: d.submit(d.payload(float(u.payload_in.value), c))))
         u.apply_dist.on_click(command(lambda c: d.submit(d.disturbance(str(u.dist_dd.value), c))))
-        u.traj_dd.on_update(lambda e: u.show_traj())
+        u.traj_dd.on_update(lambda e: (u.show_traj(), self.preview()))
+        for inputs in u.traj_inputs.values():
+            for handle in inputs.values():
+                handle.on_update(lambda e: self.preview())
+        u.interp_dd.on_update(lambda e: self.preview())
+        self.preview()
         u.ctrl_dd.on_update(lambda e: u.show_gains())
         u.upload.on_upload(lambda e: self.uploaded(client_of(e)))
         u.dl_report.on_click(lambda e: self.download("report", client_of(e)))
         u.dl_mcap.on_click(lambda e: self.download("mcap", client_of(e)))
         u.dl_metrics.on_click(lambda e: self.download("metrics", client_of(e)))
         d.on_reply = self.notify
+
+    def preview(self) -> None:
+        """Draw the Run form's path and the robot's start pose (cleared if the form's values do
+        not make a trajectory, or no waypoint file is loaded yet)."""
+        name, params = self.ui.trajectory()
+        if name == "waypoints" and "t" not in params:
+            self.dash.state.preview = None
+            return
+        params = {k: v for k, v in params.items() if k != "file"}
+        with contextlib.suppress(ConfigError, TypeError, ValueError):
+            self.dash.state.set_preview(name, params, INITIAL_OFFSET)
 
     async def _refuse(self, command: str, error: str, client: Any) -> None:
         self.dash.refuse(command, error, client)
@@ -135,6 +151,7 @@ class Callbacks:
         u.wp_info.content = f"**{html.escape(f.name)}**: {len(wp.t)} points over {wp.t[-1] - wp.t[0]:.1f} s"
         u.traj_dd.value = "waypoints"
         u.show_traj()
+        self.preview()
 
     def download(self, kind: str, client: Any) -> None:
         load = self.dash.state.load

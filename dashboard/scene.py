@@ -21,6 +21,7 @@ STILL_RAD = 0.01  #: ... and turned less than this is not updated
 TRAIL_STILL_S = 2.0  #: the trail of a robot standing still is updated this often (it shortens)
 TRAIL_POINTS = 200
 PATH_GREY, ROBOT_BLUE, D_ORANGE = (120, 120, 120), (34, 139, 230), (247, 103, 7)
+PREVIEW_GREEN = (47, 158, 68)  #: the Run form's path before Start, and the robot's start pose
 
 
 class Scene:
@@ -46,6 +47,11 @@ class Scene:
         self.robot = sc.add_frame("/robot", axes_length=0.16, axes_radius=0.012, origin_radius=0.02)
         sc.add_box("/robot/body", dimensions=(0.22, 0.31, 0.04), color=ROBOT_BLUE, opacity=0.6, cast_shadow=False)
         self.truth = sc.add_frame("/truth", axes_length=0.12, axes_radius=0.006, origin_radius=0.015, visible=False)
+        self.preview = sc.add_line_segments("/preview", np.zeros((1, 2, 3)), PREVIEW_GREEN, thickness=0.01,
+                                            visible=False)  # fmt: skip
+        self.preview_start = sc.add_frame("/preview_start", axes_length=0.12, axes_radius=0.008,
+                                          origin_radius=0.02, visible=False)  # fmt: skip
+        self.drawn_preview_version = -1
         self.trail_n = TRAIL_POINTS
         self.trail = sc.add_line_segments("/trail", np.zeros((TRAIL_POINTS - 1, 2, 3)), ROBOT_BLUE, thickness=0.008)
 
@@ -57,6 +63,7 @@ class Scene:
             pts = np.column_stack((run.path, np.zeros(run.path.shape[0])))
             seg = np.stack((pts[:-1], pts[1:]), axis=1)
             self.path = self.server.scene.add_line_segments("/path", seg, PATH_GREY, thickness=0.012)
+        self.render_preview(s)
         p = s.latest_pose
         if p is not None and not p.marker_lost:
             self.place(self.robot, p.x, p.y, 0.02, p.theta)
@@ -78,6 +85,24 @@ class Scene:
                 self.trail_head, self.trail_at = head, now
                 pts = np.column_stack((xy, np.full(xy.shape[0], 0.005)))
                 self.trail.points = np.stack((pts[:-1], pts[1:]), axis=1).astype(np.float32)
+
+    def render_preview(self, s: DashboardState) -> None:
+        """The Run form's path and start pose, while no run goes (a run draws its own path)."""
+        pv = s.preview
+        show = pv is not None and not s.running
+        if pv is not None and pv.version != self.drawn_preview_version and pv.path.shape[0] >= 2:
+            self.drawn_preview_version = pv.version
+            pts = np.column_stack((pv.path, np.full(pv.path.shape[0], 0.002)))
+            self.preview = self.server.scene.add_line_segments(
+                "/preview", np.stack((pts[:-1], pts[1:]), axis=1), PREVIEW_GREEN, thickness=0.01, visible=show
+            )
+            x, y, th = pv.start
+            self.preview_start.position = (x, y, 0.02)
+            self.preview_start.wxyz = (math.cos(th / 2), 0.0, 0.0, math.sin(th / 2))
+        if self.preview.visible != show:
+            self.preview.visible = show
+        if self.preview_start.visible != show:
+            self.preview_start.visible = show
 
     def place(self, node: Any, x: float, y: float, z: float, theta: float | None = None) -> None:
         """Move a scene node, unless it moved less than ``STILL_M`` and turned less than

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from wmr.config import initial_pose
 from wmr.conversions import pose_from_truth
 from wmr.messages import (
     BridgeHealth,
@@ -212,6 +213,16 @@ class RunInfo:
         return self.traj.period if self.traj is not None else None
 
 
+@dataclass
+class Preview:
+    """The path chosen on the Run form before Start, and where a reset puts the robot."""
+
+    trajectory: str
+    path: np.ndarray  #: (N, 2) x, y
+    start: tuple[float, float, float]  #: x, y, theta of the robot at a reset
+    version: int = 0
+
+
 def sample_path(traj: Trajectory, samples: int = PATH_SAMPLES) -> np.ndarray:
     """(N, 2) points of one loop of ``traj`` (or its whole span for waypoints)."""
     if isinstance(traj, Waypoints):
@@ -301,6 +312,7 @@ class DashboardState:
         self.bridge_arrival = 0.0  #: wall time it came
         self.messages = 0  #: wire messages taken in
         self._path_version = 0
+        self.preview: Preview | None = None  #: the Run form's path, drawn while no run goes
 
     # --- inputs ---------------------------------------------------------------------------
 
@@ -322,7 +334,7 @@ class DashboardState:
         gd_r, gd_l = tr.gamma_dot_right, tr.gamma_dot_left
         self.slip_true.append(tr.stamp, (gd_r + gd_l) / 2.0, tr.eta_dot, (gd_r - gd_l) / (2.0 * self.robot.b))
         run = self.run
-        if run is not None and run.traj is not None and self._running():
+        if run is not None and run.traj is not None and self.running:
             ref = run.traj.sample(tr.stamp - run.t0)
             te1, te2, _, _ = tracking_error(pose_from_truth(tr), ref)
             d1, d2 = slip_disturbance(te1, te2, tr.gamma_dot_right, tr.gamma_dot_left, tr.eta_dot, self.robot.b)
@@ -416,6 +428,16 @@ class DashboardState:
         self._bump(run)
         return run
 
+    def set_preview(self, name: str, params: dict[str, Any], offset: tuple[float, float, float]) -> Preview:
+        """The Run form's trajectory as it would start; ConfigError/TypeError/ValueError if its
+        parameters do not make one (the preview is then cleared)."""
+        self.preview = None
+        traj = make_trajectory(name, **params)
+        p0 = initial_pose(traj, offset)
+        self._path_version += 1
+        self.preview = Preview(name, sample_path(traj), (p0.x, p0.y, p0.theta), self._path_version)
+        return self.preview
+
     def note_reply(self, command: str, reply: CommandReply, now: float | None = None) -> Reply:
         r = Reply(command, reply.ok, reply.error, time.time() if now is None else now, dict(reply.detail))
         self.replies.append(r)
@@ -425,7 +447,9 @@ class DashboardState:
         self._path_version += 1
         run.version = self._path_version
 
-    def _running(self) -> bool:
+    @property
+    def running(self) -> bool:
+        """The controller is on a run (tracking, or stopped by its deadman)."""
         st = self.latest_status
         return st is not None and st.state in ("running", "deadman")
 
@@ -488,7 +512,10 @@ class DashboardState:
     def trail(self, now: float, seconds: float, points: int) -> np.ndarray:
         """(points, 2) measured positions over the last ``seconds``, padded with the oldest
         (a fixed count, so the scene's segments keep their shape)."""
-        rows = self.poses.since(now - seconds)
+        start = now - seconds
+        if self.run is not None:  # the trail starts over with each run
+            start = max(start, self.run.t0)
+        rows = self.poses.since(start)
         if rows.shape[0] == 0:
             p = self.latest_pose
             xy = np.array([[p.x, p.y]]) if p is not None else np.zeros((1, 2))

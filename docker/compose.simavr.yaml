@@ -18,6 +18,12 @@ services:
     command: [wmr, simulator, --robot, "${WMR_ROBOT:-sim}", --connect, tcp/router:7447,
               --serial, --mcu, simavr, --mcu-listen, "0.0.0.0:5555", --pose-hz, "0",
               --config, /config/simulator.toml]
+    # Two busy processes in one container (the simulator and the simavr harness, about 0.3 and
+    # 0.4 of a core at real time) where every other container holds one: a CPU weight of one
+    # container starved the harness on a busy 2-core machine (it ran at 0.4x real time and the
+    # firmware read the encoders wrong: -29 rad/s). Three shares put it level with the processes
+    # it holds.
+    cpu_shares: 3072
 
   motor-bridge:
     environment:

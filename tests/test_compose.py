@@ -164,20 +164,22 @@ def latencies(mcap: Path) -> dict[str, float]:
 
     from services.common.recording import read_mcap
     from wmr import keys
-    from wmr.messages import WheelCommandMsg, WheelState, decode
+    from wmr.messages import PoseMsg, WheelCommandMsg, WheelState, decode
 
     states: list[float] = []
     cmds: list[float] = []
-    first_use: dict[float, float] = {}  #: pose capture stamp -> the first command computed on it
-    for topic, _, data in read_mcap(mcap):
+    poses: list[tuple[float, float]] = []  #: (capture stamp, arrival at the recorder), both s
+    for topic, log_ns, data in read_mcap(mcap):
         if topic == keys.key(ROBOT, "wheels/state"):
             states.append(decode(WheelState, data).stamp)
+        elif topic == keys.key(ROBOT, "pose"):
+            pose = decode(PoseMsg, data)
+            if not pose.marker_lost:
+                poses.append((pose.stamp, log_ns / 1e9))
         elif topic == keys.key(ROBOT, "wheels/cmd"):
             cmd = decode(WheelCommandMsg, data)
             if cmd.reason == "track":
                 cmds.append(cmd.stamp)
-                if cmd.pose_stamp > 0:
-                    first_use[cmd.pose_stamp] = min(first_use.get(cmd.pose_stamp, cmd.stamp), cmd.stamp)
     states.sort()
     answer: dict[int, float] = {}
     for t in sorted(cmds):
@@ -186,9 +188,17 @@ def latencies(mcap: Path) -> dict[str, float]:
             answer[i] = t - states[i]
     assert len(answer) > 100, f"{len(answer)} wheel states answered by a command in {mcap}"
     q = statistics.quantiles(answer.values(), n=100, method="inclusive")
-    # pose -> wheel command: from the camera's capture to the first command that used the pose
-    assert len(first_use) > 100, f"{len(first_use)} poses used by a command in {mcap}"
-    qp = statistics.quantiles([c - p for p, c in first_use.items()], n=100, method="inclusive")
+    # pose -> wheel command: from the camera's capture to the first tracking command computed
+    # after the pose was on the wire (its arrival at the recorder, a bound on its arrival at the
+    # controller); the controller steps on wheel states, so this includes the wait for one
+    cmds.sort()
+    seen = []
+    for captured, arrived in poses:
+        i = bisect.bisect_left(cmds, arrived)
+        if i < len(cmds):
+            seen.append(cmds[i] - captured)
+    assert len(seen) > 100, f"{len(seen)} poses followed by a command in {mcap}"
+    qp = statistics.quantiles(seen, n=100, method="inclusive")
     return {
         "state_to_cmd_p50_ms": round(1000 * q[49], 1), "state_to_cmd_p99_ms": round(1000 * q[98], 1),
         "pose_to_cmd_p50_ms": round(1000 * qp[49], 1), "pose_to_cmd_p99_ms": round(1000 * qp[98], 1),
@@ -276,6 +286,12 @@ class Stack:
     def logs(self, service: str) -> str:
         done = self("logs", "--no-color", service)
         return done.stdout + done.stderr
+
+    def keep_logs(self, folder: Path) -> None:
+        """Every service's log into ``folder`` (before a teardown: what a failure left behind)."""
+        folder.mkdir(parents=True, exist_ok=True)
+        for service in self.ps():
+            (folder / f"{service}.log").write_text(self.logs(service))
 
     def ps(self) -> dict[str, dict[str, Any]]:
         """`compose ps -a` by service: State, Health, ..."""
@@ -555,6 +571,7 @@ def test_the_simavr_variant_tracks_through_the_real_firmware(
         assert real["pose_rate_hz"] > 10, seen
         assert real["steady_rms_error_m"] <= 1.5 * outside["steady_rms_error_m"], seen
     finally:
+        s.keep_logs(tmp_path / "logs")
         s.remove_everything()
     assert s.leftovers() == {"containers": [], "networks": [], "volumes": []}
 
@@ -613,7 +630,7 @@ def test_the_hardware_profile_runs_on_a_video_and_a_host_pty(host: dict[str, Any
         [sys.executable, "-m", "services.simulator.standalone_mcu", "--pty-link", str(tmp_path / "mcu")],
         stdout=subprocess.PIPE, stderr=emu_log, text=True, cwd=ROOT,
     )  # fmt: skip
-    s = None
+    s: Stack | None = None
     try:
         assert emu.stdout is not None
         pty = emu.stdout.readline().strip()
@@ -664,8 +681,11 @@ def test_the_hardware_profile_runs_on_a_video_and_a_host_pty(host: dict[str, Any
             session.close()
     finally:
         if s is not None:
+            s.keep_logs(tmp_path / "logs")
             s.remove_everything()
         emu.terminate()
         emu.wait(10)
+        if emu.stdout is not None:
+            emu.stdout.close()
         emu_log.close()
     assert s.leftovers() == {"containers": [], "networks": [], "volumes": []}

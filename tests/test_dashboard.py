@@ -275,6 +275,61 @@ def test_scene_skips_still_nodes_and_holds_after_a_command(tmp_path: Any) -> Non
         server.stop()
 
 
+def test_the_form_s_path_is_previewed_until_a_run_goes_and_the_trail_starts_with_each_run(tmp_path: Any) -> None:
+    """Before Start the scene shows the Run form's path and where a reset puts the robot; a
+    form that makes no trajectory clears it; a run hides it (its own path is drawn), and the
+    trail holds only the poses since the run's start."""
+    import types
+
+    import viser
+
+    from dashboard.load_test import INITIAL_OFFSET
+    from wmr.config import initial_pose
+    from wmr.trajectories import make_trajectory
+
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    try:
+        node: Any = types.SimpleNamespace(rejected={}, robot="scene")
+        dash = Dashboard(node, DashboardConfig(runs_dir=tmp_path, scene_hz=60.0))
+        ui = Ui(server, dash)
+        s, t = dash.state, time.time()
+        ui.render(t)
+        pv = s.preview
+        assert pv is not None and pv.trajectory == "circle" and ui.scene.preview.visible
+        p0 = initial_pose(make_trajectory("circle"), INITIAL_OFFSET)
+        assert tuple(ui.scene.preview_start.position[:2]) == pytest.approx((p0.x, p0.y))
+        assert ui.scene.preview_start.visible
+
+        ui.traj_dd.value = "eight"
+        ui.callbacks.preview()  # what the dropdown's callback does
+        ui.render(t + 0.1)
+        assert s.preview is not None and s.preview.trajectory == "eight" and s.preview.version > pv.version
+        drawn = np.asarray(ui.scene.preview.points)
+        want = initial_pose(make_trajectory("eight"), INITIAL_OFFSET)
+        assert tuple(ui.scene.preview_start.position[:2]) == pytest.approx((want.x, want.y))
+        assert drawn.shape[0] > 50 and np.abs(drawn[:, :, 0]).max() == pytest.approx(1.0, abs=0.02)  # amp_x 1 m
+
+        ui.traj_inputs["eight"]["amp_x"].value = -1.0  # no such trajectory: no preview
+        ui.callbacks.preview()
+        assert s.preview is None
+
+        # a run: no preview, its own path, and a trail from its start on
+        for k in range(20):
+            s.on_pose(PoseMsg(stamp=t + 0.2 + 0.05 * k, x=0.01 * k, y=0.0, theta=0.0))
+        ui.traj_inputs["eight"]["amp_x"].value = 1.0
+        ui.callbacks.preview()
+        t0 = t + 0.7  # the run starts after 10 of those poses
+        s.set_run({"t0": t0, "trajectory": {"name": "eight"}, "controller": {"name": "dob"}})
+        s.on_status(ControllerStatusMsg(stamp=t + 1.2, state="running", trajectory="eight", pose_stamp=t + 1.2,
+                                        t_run=t + 1.2 - t0))  # fmt: skip
+        ui.render(t + 1.3)
+        assert not ui.scene.preview.visible and not ui.scene.preview_start.visible
+        trail = s.trail(t + 1.3, 60.0, 50)
+        assert trail[:, 0].min() == pytest.approx(0.10)  # nothing from before t0
+    finally:
+        server.stop()
+
+
 # --- wiring against a real router -------------------------------------------------------------
 
 ROBOT = "dashwire"

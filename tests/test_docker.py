@@ -276,7 +276,8 @@ def test_the_simavr_override_changes_only_the_simulators_mcu_and_image(
     assert argv[argv.index("--mcu") + 1] == "simavr"
     i = argv.index("--mcu")
     assert argv[:i] + argv[i + 2 :] == emu_argv  # nothing else differs
-    assert {k: v for k, v in sim.items() if k not in ("image", "build", "command")} == {
+    assert sim["cpu_shares"] == 3072  # two busy processes: three shares
+    assert {k: v for k, v in sim.items() if k not in ("image", "build", "command", "cpu_shares")} == {
         k: v for k, v in emu.items() if k not in ("image", "build", "command")
     }
     # the command parses, and its config holds with the image's prebuilt firmware
