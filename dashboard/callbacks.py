@@ -56,7 +56,7 @@ class Callbacks:
         u.load_btn.on_click(command(self.load_test))
         u.apply_payload.on_click(command(lambda c: d.submit(d.payload(float(u.payload_in.value), c))))
         u.apply_dist.on_click(command(lambda c: d.submit(d.disturbance(str(u.dist_dd.value), c))))
-        u.traj_dd.on_update(lambda e: (u.show_traj(), self.preview()))
+        u.traj_dd.on_update(self.trajectory_chosen)
         for inputs in u.traj_inputs.values():
             for handle in inputs.values():
                 handle.on_update(lambda e: self.preview())
@@ -68,6 +68,10 @@ class Callbacks:
         u.dl_mcap.on_click(lambda e: self.download("mcap", client_of(e)))
         u.dl_metrics.on_click(lambda e: self.download("metrics", client_of(e)))
         d.on_reply = self.notify
+
+    def trajectory_chosen(self, _: Any) -> None:
+        self.ui.show_traj()
+        self.preview()
 
     def preview(self) -> None:
         """Draw the Run form's path and the robot's start pose (cleared if the form's values do

@@ -25,6 +25,9 @@ LIGHT_BLUE, LIGHT_ORANGE = "#74c0fc", "#ffa94d"  #: the true values beside BLUE 
 DASHED = [4, 4]  #: a true value, drawn dashed next to its estimate
 Y_AXIS_PX = 64  #: room for "-0.0025" at the axis font
 PADDING = (14, 8, 0, 0)  #: px top, right, bottom, left: the top tick's label is not clipped
+#: px at least between y ticks (uPlot's default 30 left a 70 px plot with one tick at some scales)
+Y_TICK_SPACE_PX = 18
+CHART_PX = 180  #: each chart's height: title, a plot of about 100 px, the x axis and the legend
 
 
 def series(label: str, colour: str, dash: list[int] | None = None, scale: str = "y") -> dict[str, Any]:
@@ -76,8 +79,12 @@ CHART_SPECS: dict[str, ChartSpec] = {
     "slip": ChartSpec(
         "slip: estimated and true",
         "m/s",
-        (series("speed", BLUE), series("lateral", ORANGE), truth("speed true", LIGHT_BLUE),
-         truth("lateral true", LIGHT_ORANGE)),  # fmt: skip
+        (
+            series("speed", BLUE),
+            series("lateral", ORANGE),
+            truth("speed true", LIGHT_BLUE),
+            truth("lateral true", LIGHT_ORANGE),
+        ),
         soft=0.01,
     ),
 }
@@ -90,8 +97,12 @@ def _soft_range(soft: float, nonnegative: bool) -> dict[str, Any]:
 
 
 def scales(window: float, spec: ChartSpec | None = None) -> dict[str, Any]:
-    """The x range of a chart showing the last ``window`` seconds, and its y scales."""
-    out: dict[str, Any] = {"x": {"time": False, "range": (-window, 0.0)}}
+    """The scales of a chart showing the last ``window`` seconds: x, and the y scales' soft ranges."""
+    # x follows the data (the grid spans the window): viser keeps a fixed x range across data
+    # updates (uplot-react with resetScales=false), so uPlot computed its ticks once, when the
+    # chart was made, and a chart made before the tab had its size showed no x ticks at all.
+    del window  # the grid of DashboardState.charts spans it
+    out: dict[str, Any] = {"x": {"time": False}}
     if spec is not None:
         out["y"] = {"range": _soft_range(spec.soft, spec.nonnegative)}
         if spec.right_unit:
@@ -102,11 +113,11 @@ def scales(window: float, spec: ChartSpec | None = None) -> dict[str, Any]:
 def axes(spec: ChartSpec) -> tuple[dict[str, Any], ...]:
     out: list[dict[str, Any]] = [
         {"scale": "x", "label": "s before now", "labelSize": 18},
-        {"scale": "y", "label": spec.unit, "size": Y_AXIS_PX, "labelSize": 18},
+        {"scale": "y", "label": spec.unit, "size": Y_AXIS_PX, "labelSize": 18, "space": Y_TICK_SPACE_PX},
     ]
     if spec.right_unit:
         out.append({"scale": "right", "side": 1, "label": spec.right_unit, "size": Y_AXIS_PX, "labelSize": 18,
-                    "grid": {"show": False}})  # fmt: skip
+                    "space": Y_TICK_SPACE_PX, "grid": {"show": False}})  # fmt: skip
     return tuple(out)
 
 
@@ -124,7 +135,7 @@ def build_charts(gui: Any, window: float) -> dict[str, Any]:
             scales=scales(window, spec),
             axes=axes(spec),
             padding=PADDING,
-            height=150,
+            height=CHART_PX,
             legend={"show": True, "live": False},
             cursor={"show": False},
         )

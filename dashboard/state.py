@@ -111,20 +111,19 @@ def tidy(x: np.ndarray, series: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...
     """Chart data uPlot can scale: it takes the first value of each series as the start of its
     range search, so a leading NaN (viser sends float64, there is no null) blanks the chart.
 
-    The rows before every series that has data has started are dropped (the x scale is fixed,
-    so the chart just starts later); a series with no data at all gets one finite value (the
-    first of another series, so the range does not change) and draws nothing."""
+    Every row is kept, so that every chart spans the whole window (x follows the data, see
+    :func:`dashboard.charts.scales`). A series whose data starts later gets its first finite
+    value in the first row, an isolated point that draws nothing and does not change the range;
+    a series with no data at all gets the first value of another series there."""
     finite = [np.isfinite(y) for y in series]
-    starts = [int(np.argmax(f)) for f in finite if f.any()]
-    if not starts:
+    if not any(f.any() for f in finite):
         return (x[-1:], *(np.zeros(1) for _ in series))
-    i0 = max(starts)
-    out = [y[i0:].copy() for y in series]
-    ref = next(y[0] for y in out if np.isfinite(y[0]))
-    for y in out:
+    out = [y.copy() for y in series]
+    ref = next(y[int(np.argmax(f))] for y, f in zip(series, finite, strict=True) if f.any())
+    for y, f in zip(out, finite, strict=True):
         if not np.isfinite(y[0]):
-            y[0] = ref
-    return (x[i0:], *out)
+            y[0] = y[int(np.argmax(f))] if f.any() else ref
+    return (x, *out)
 
 
 def time_grid(now: float, window_s: float, points: int) -> np.ndarray:

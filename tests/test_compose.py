@@ -195,7 +195,7 @@ def latencies(mcap: Path) -> dict[str, float]:
     seen = []
     for captured, arrived in poses:
         i = bisect.bisect_left(cmds, arrived)
-        if i < len(cmds):
+        if 0 < i < len(cmds):  # while the run tracks (poses before its start wait for it)
             seen.append(cmds[i] - captured)
     assert len(seen) > 100, f"{len(seen)} poses followed by a command in {mcap}"
     qp = statistics.quantiles(seen, n=100, method="inclusive")

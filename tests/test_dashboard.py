@@ -88,9 +88,10 @@ def test_tidy_never_starts_a_series_with_nan() -> None:
     full = np.array([9.0, 8.0, 7.0, 6.0, 5.0])
     none = np.full(5, np.nan)
     tx, a, b, c = tidy(x, (full, late, none))
-    assert tx.tolist() == [2.0, 3.0, 4.0]
-    assert a.tolist() == [7.0, 6.0, 5.0] and b.tolist() == [1.0, 2.0, 3.0]
-    assert c[0] == 7.0 and np.isnan(c[1:]).all()  # one finite value that does not widen the range
+    assert tx.tolist() == x.tolist()  # the whole window, on every chart
+    assert a.tolist() == full.tolist()
+    assert b[0] == 1.0 and np.isnan(b[1]) and b[2:].tolist() == [1.0, 2.0, 3.0]  # an isolated first point
+    assert c[0] == 9.0 and np.isnan(c[1:]).all()  # one finite value that does not widen the range
     tx, a = tidy(x, (none,))
     assert tx.size == 1 and a.tolist() == [0.0]
 
@@ -180,7 +181,8 @@ def test_charts_share_one_time_axis() -> None:
         assert all(np.isfinite(a[0]) for a in data)
         assert data[0].max() <= 0.0 and data[0].min() >= -20.0
     x, e1, _ = charts["error"]
-    assert x[0] >= -10.6  # the 10 s with no data before are left out (0.5 s of slack at the edge)
+    assert x[0] <= -19.8  # the whole window, the 10 s with no data before too (an empty stretch)
+    assert np.isnan(e1[1 : int(np.searchsorted(x, -10.6))]).all()
     assert np.nanmax(e1) == pytest.approx(299.0, abs=5.0)  # mm
     _, v_est, lat_est, v_true, lat_true = charts["slip"]
     assert np.nanmax(v_est) == pytest.approx(-0.002) and np.nanmax(lat_est) == pytest.approx(0.001)

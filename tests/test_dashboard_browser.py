@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
+import re
 import subprocess
 import sys
 import time
@@ -118,6 +119,19 @@ def status(page: Any) -> dict[str, str]:
     return got or {}
 
 
+CHARTS_JS = """() => {
+  const tp = window.__viserTestpoints && window.__viserTestpoints.uplots;
+  if (!tp) return null;
+  return Object.values(tp).map(v => {
+    const u = v.chart;
+    return {title: u.root.querySelector('.u-title')?.textContent || '',
+            axes: u.axes.map(a => ({label: a.label || '', values: a._values || [], side: a.side, scale: a.scale})),
+            strokes: u.series.slice(1).map(s => String(s._stroke || s.stroke)),
+            y: [u.scales.y.min, u.scales.y.max],
+            labels: u.series.slice(1).map(s => s.label)};
+  });
+}"""
+
 ERROR_CHART_JS = """() => {
   const tp = window.__viserTestpoints && window.__viserTestpoints.uplots;
   if (!tp) return null;
@@ -166,6 +180,22 @@ def test_dashboard_drives_the_stack_from_the_browser(dashboard_stack: dict[str, 
             chart_now = page.evaluate(ERROR_CHART_JS)
             assert chart_now is not None and chart_now["last"] != chart_before["last"], "the error chart updates"
             assert chart_now["created"] == 1, "the chart is updated, not rebuilt"
+            # Charts that read right: x ticks in seconds before now, a unit on every y axis, a colour
+            # of its own for each series, latency on its own axis, signed ticks, no debug text.
+            charts = page.evaluate(CHARTS_JS)
+            assert charts is not None and len(charts) == 5, charts
+            for c in charts:
+                x_axis, y_axis = c["axes"][0], c["axes"][1]
+                assert x_axis["label"] == "s before now" and len(x_axis["values"]) >= 2, c
+                assert all(float(v) <= 0 for v in x_axis["values"]), c
+                assert y_axis["label"] and y_axis["label"] in c["title"] and len(y_axis["values"]) >= 3, c
+                assert len(set(c["strokes"])) == len(c["strokes"]), c  # no two series alike in the legend
+                assert all("(dashed)" in lab for lab in c["labels"] if "true" in lab or "meas" in lab), c
+            timing = next(c for c in charts if c["title"].startswith("camera"))
+            assert [a["label"] for a in timing["axes"]] == ["s before now", "Hz", "ms"]
+            assert timing["axes"][2]["side"] == 1  # latency on its own axis, on the right
+            body = page.inner_text("body")
+            assert "client(s)" not in body and not re.search(r"\bframe \d+", body), "debug text on the page"
             # The other tab sees the same run and the same widget values (shared state).
             assert status(other)["state"] == "running"
             assert other.get_by_label("Trajectory", exact=True).input_value() == "eight"
