@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import html
 import math
+from typing import Any
 
-from dashboard.state import SERVICES, DashboardState, LoadTest
+from dashboard.state import SERVICES, DashboardState, LoadTest, RunInfo
 
 STATE_COLOURS = {"running": "#2f9e44", "idle": "#868e96", "estop": "#e03131", "deadman": "#f08c00"}
 
@@ -26,6 +27,27 @@ def num(v: float, fmt: str = ".3f") -> str:
 def for_the_page(error: str) -> str:
     """A command's error as the operator reads it here: the page's buttons, not the query keys."""
     return error.replace("send controller/clear", "press Clear e-stop (controller/clear)")
+
+
+def run_text(run: RunInfo | None) -> str:
+    """Above the Run form: the run that goes, and that the form is a draft."""
+    if run is None:
+        return ('<div id="wmr-run" data-running="0" style="font-size:12px;color:#495057">'
+                "No run: <b>Start</b> sends the form below.</div>")  # fmt: skip
+
+    def words(params: dict[str, Any]) -> str:
+        return ", ".join(f"{k} {v:g}" for k, v in params.items() if isinstance(v, (int, float)) and k != "name")
+
+    traj = html.escape(f"{run.trajectory} ({words(run.params)})" if words(run.params) else run.trajectory)
+    ctrl = html.escape(f"{run.controller} ({words(run.controller_params)})" if words(run.controller_params)
+                       else run.controller)  # fmt: skip
+    return (
+        f'<div id="wmr-run" data-running="1" data-trajectory="{html.escape(run.trajectory)}" '
+        f'data-controller="{html.escape(run.controller)}" style="font-size:12px;line-height:1.4">'
+        f'<span style="background:#2f9e44;color:white;border-radius:4px;padding:0 4px">running</span> '
+        f"{traj} with {ctrl}. The form shows it; what you change there is a draft until "
+        "<b>Start</b> (a new run) or <b>Apply gains to the running law</b>.</div>"
+    )
 
 
 def status_text(s: DashboardState, now: float, frame: int) -> str:
@@ -117,11 +139,19 @@ def health_text(s: DashboardState, now: float, rejected: int) -> str:
             f"<td>{mark}</td><td style='color:#868e96'>{when}</td></tr>"
         )
     link_state = html.escape(s.bridge.state if s.bridge else "")
+    st = s.latest_status
+    if st is not None and st.estimator == "ekf":
+        est = (f"ekf: {st.poses_rejected} pose(s) refused by its gate, {st.estimator_reinits} re-init(s), "
+               f"{st.poses_refused} untrusted pose(s) refused")  # fmt: skip
+    else:
+        est = "none (the law steps on each pose)" if st is not None else "n/a (no controller status)"
     return (
         '<div id="wmr-health" style="font-size:13px"><table style="width:100%">'
         + "".join(rows)
         + f'<tr id="wmr-link" data-state="{link_state}"><td>link (motor bridge)</td>'
-        f"<td colspan=2>{html.escape(s.link_text(now))}</td></tr></table>"
+        f"<td colspan=2>{html.escape(s.link_text(now))}</td></tr>"
+        f'<tr id="wmr-camera"><td>camera (vision)</td><td colspan=2>{html.escape(s.camera_text(now))}</td></tr>'
+        f'<tr id="wmr-estimator"><td>estimator</td><td colspan=2>{html.escape(est)}</td></tr></table>'
         f"<div style='color:#868e96;font-size:12px;margin-top:6px'>{s.messages} messages in, "
         f"{rejected} rejected as invalid</div></div>"
     )

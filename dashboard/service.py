@@ -32,6 +32,7 @@ from wmr.disturbances import load_profile
 from wmr.errors import ConfigError
 from wmr.messages import (
     BridgeHealth,
+    CameraStats,
     CommandReply,
     ControllerStatusMsg,
     Empty,
@@ -67,6 +68,7 @@ class Dashboard:
         self.wake = asyncio.Event()  #: set to push the status boxes now, between frames
         self._tasks: set[asyncio.Future[Any]] = set()
         self.own_runs: set[str] = set()  #: ids of the runs this dashboard started (it replaces them unasked)
+        self._asked: set[int] = set()  #: run versions whose detail was asked of the controller
         self.on_reply: Callable[[str, CommandReply, Any], None] = lambda cmd, reply, client: None
 
     def declare(self) -> None:
@@ -79,6 +81,7 @@ class Dashboard:
             ("wheels/state", WheelState, s.on_wheels),
             ("reference", Reference, s.on_reference),
             ("bridge/health", BridgeHealth, s.on_bridge),
+            ("vision/stats", CameraStats, s.on_camera),
         )
         for suffix, kind, handler in subs:
             n.subscribe(suffix, kind, handler)
@@ -89,6 +92,29 @@ class Dashboard:
         self.state.on_status(st)
         if prev is None or prev.state != st.state:
             self.wake.set()
+        run = self.state.run
+        if run is not None and run.traj is None and run.version not in self._asked:
+            # A run started elsewhere (a script, another dashboard, before a restart): ask the
+            # controller for its trajectory and gains, so the page shows the run as it is.
+            self._asked.add(run.version)
+            task = asyncio.ensure_future(self._learn_run(run.version))
+            self._tasks.add(task)
+            task.add_done_callback(self._tasks.discard)
+
+    async def _learn_run(self, version: int) -> None:
+        """``controller/gains`` with no parameters (a read): the running run's detail."""
+        key = self.node.allowed_key("controller/gains", "read")
+        reply = await query(self.node.session, key, SetGains(params={}), timeout=2.0)
+        run = self.state.run
+        if not reply.ok or run is None or run.version != version:
+            return  # no run any more, or another one started meanwhile
+        if abs(float(reply.detail.get("t0", -1.0)) - run.t0) > 0.05:
+            return  # the reply is about another run
+        try:
+            self.state.set_run(reply.detail)
+        except (ConfigError, TypeError, ValueError) as exc:  # should not happen: the controller built it
+            log.warning("cannot draw the running run's path: %s", exc)
+        self.wake.set()
 
     def _on_alive(self, key: str, alive: bool) -> None:
         self.state.on_alive(key, alive)

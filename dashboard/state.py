@@ -23,6 +23,7 @@ from wmr.config import initial_pose
 from wmr.conversions import pose_from_truth
 from wmr.messages import (
     BridgeHealth,
+    CameraStats,
     CommandReply,
     ControllerStatusMsg,
     PoseMsg,
@@ -309,6 +310,9 @@ class DashboardState:
         self.load: LoadTest | None = None
         self.bridge: BridgeHealth | None = None  #: the motor bridge's newest bridge/health (2 Hz)
         self.bridge_arrival = 0.0  #: wall time it came
+        self.camera: CameraStats | None = None  #: vision's newest vision/stats (every 2 s)
+        self.camera_arrival = 0.0
+        self.camera_noise: tuple[float, float] | None = None  #: m, rad: the last measured with the marker still
         self.messages = 0  #: wire messages taken in
         self._path_version = 0
         self.preview: Preview | None = None  #: the Run form's path, drawn while no run goes
@@ -374,6 +378,27 @@ class DashboardState:
     def on_bridge(self, h: BridgeHealth, now: float | None = None) -> None:
         self.messages += 1
         self.bridge, self.bridge_arrival = h, time.time() if now is None else now
+
+    def on_camera(self, c: CameraStats, now: float | None = None) -> None:
+        """vision/stats (every 2 s): the camera as the tracker measures it."""
+        self.messages += 1
+        self.camera, self.camera_arrival = c, time.time() if now is None else now
+        if c.static:  # the noise is measured only while the marker stands still: keep the last figure
+            self.camera_noise = (c.noise_m, c.noise_rad)
+
+    def camera_text(self, now: float) -> str:
+        """The camera as vision measures it, in words ("n/a" without vision/stats)."""
+        c = self.camera
+        if c is None:
+            return "n/a (no vision/stats heard: poses from the simulator, or no vision service)"
+        words = f"{c.rate_hz:.1f} poses/s, latency {1000 * c.latency:.0f} ms (p95 {1000 * c.latency_p95:.0f} ms)"
+        if self.camera_noise is not None:
+            words += f", noise {1000 * self.camera_noise[0]:.2f} mm / {self.camera_noise[1]:.4f} rad"
+        else:
+            words += ", noise: measured once the marker stands still"
+        if now - self.camera_arrival > 5.0:
+            words = f"stale: last report {now - self.camera_arrival:.0f} s ago ({words})"
+        return words
 
     def link_text(self, now: float) -> str:
         """The serial link as the motor bridge reports it, in words ("n/a" without a bridge)."""

@@ -13,7 +13,7 @@ from typing import Any
 
 from dashboard.callbacks import Callbacks
 from dashboard.charts import CHART_SPECS, scales
-from dashboard.page_text import health_text, load_text, status_text
+from dashboard.page_text import health_text, load_text, run_text, status_text
 from dashboard.scene import Scene
 from dashboard.service import Dashboard
 from dashboard.widgets import Widgets
@@ -31,6 +31,7 @@ class Ui(Widgets):
         self.next_scene = 0.0
         self.scene_held_until = 0.0  #: no scene updates before this time (see :meth:`hold_scene`)
         self.scene = Scene(server)
+        self.form_run_version = -1  #: the run whose trajectory and gains the Run form was last set to
         super().__init__(server, dash.tuning, float(dash.cfg.window_s))
         self.callbacks = Callbacks(self, dash, self.hold_scene)
         self.callbacks.wire()
@@ -71,12 +72,41 @@ class Ui(Widgets):
                 f'<div id="wmr-frame" data-frame="{self.frame}" data-clients="{len(self.server.get_clients())}" '
                 f'data-window="{window:g}" hidden></div>'
             )
+            self.follow_run()
             if self.frame % 3 == 0:
                 self.health_html.content = health_text(self.state, now, self.rejected())
             self.render_load()
             if now >= self.next_scene and now >= self.scene_held_until:
                 self.next_scene = max(self.next_scene + 1.0 / cfg.scene_hz, now)
                 self.scene.render(self.state, now, cfg.trail_s)
+
+    def follow_run(self) -> None:
+        """The Run form shows the run the controller runs: on connect, and whenever a run starts,
+        wherever it was started. Edits after that are a draft until Start or Apply gains."""
+        run, running = self.state.run, self.state.running
+        self.run_html.content = run_text(run if running else None)
+        if run is None or not running or run.traj is None or run.version == self.form_run_version:
+            return
+        self.form_run_version = run.version
+        params = {k: v for k, v in run.params.items() if k != "name"}
+        if run.trajectory in self.traj_inputs:
+            self.traj_dd.value = run.trajectory
+            for k, handle in self.traj_inputs[run.trajectory].items():
+                if isinstance(params.get(k), (int, float)):
+                    handle.value = float(params[k])
+        elif run.trajectory == "waypoints" and {"t", "x", "y"} <= set(params):
+            self.traj_dd.value = "waypoints"
+            self.waypoints = {k: params[k] for k in ("t", "x", "y")}
+            if "interpolation" in params:
+                self.interp_dd.value = str(params["interpolation"])
+            self.wp_info.content = f"the running run's {len(params['t'])} points"
+        self.show_traj()
+        if run.controller in self.gain_inputs:
+            self.ctrl_dd.value = run.controller
+            for k, handle in self.gain_inputs[run.controller].items():
+                if isinstance(run.controller_params.get(k), (int, float)):
+                    handle.value = float(run.controller_params[k])
+            self.show_gains()
 
     def render_status(self, now: float) -> None:
         """Between frames, when something a user waits for happened (a command's reply, a

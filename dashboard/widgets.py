@@ -82,6 +82,7 @@ class Widgets:
         self.ctrl_dd = gui.add_dropdown("Controller", tuple(CONTROLLERS), initial_value="dob")
         self.start_btn = gui.add_button("Start", color="green", icon=viser.Icon.PLAYER_PLAY)
         self.stop_btn = gui.add_button("Stop", icon=viser.Icon.PLAYER_STOP)
+        self.run_html = gui.add_html("")  #: what runs, and that the form below is a draft
         self.reset_cb = gui.add_checkbox("Reset the simulated robot to the path start", True)
         self.traj_inputs: dict[str, dict[str, Any]] = {}
         self.traj_folders: dict[str, Any] = {}

@@ -251,6 +251,12 @@ def test_gains_change_rebuilds_the_law_and_ramps() -> None:
     ok = reply(m2.handle(Gains(SetGains(params={"kx": 3.0})), T0 + 0.1))
     assert ok.ok and ok.detail["controller"]["kx"] == 3.0 and ok.detail["changed"] == ["kx"]
     assert m2.ramp is not None and m2.ramp.why == "gains"
+    # No parameters: a read of the running run (trajectory, law, t0), and nothing changes.
+    m2.ramp = None
+    read = reply(m2.handle(Gains(SetGains(params={})), T0 + 0.2))
+    assert read.ok and read.detail["changed"] == [] and m2.ramp is None
+    assert read.detail["trajectory"]["name"] == "circle" and read.detail["controller"]["kx"] == 3.0
+    assert read.detail["t0"] == m2.run.t0 and read.detail["run_id"] == m2.run.run_id  # type: ignore[union-attr]
 
 
 def test_poses_from_another_source_or_not_newer_are_refused() -> None:

@@ -216,6 +216,27 @@ def test_the_link_is_what_the_bridge_reports() -> None:
     assert s.link_text(103.0).startswith("stale: last report 4 s ago (connected)")
 
 
+def test_the_health_tab_shows_the_camera_and_the_estimator() -> None:
+    from dashboard.page_text import health_text
+    from wmr.messages import CameraStats
+
+    s = DashboardState()
+    assert s.camera_text(100.0).startswith("n/a")
+    s.on_camera(CameraStats(stamp=99.0, poses=60, rate_hz=29.9, latency=0.021, latency_p95=0.034, window=2.0), 99.5)
+    want = "29.9 poses/s, latency 21 ms (p95 34 ms), noise: measured once the marker stands still"
+    assert s.camera_text(100.0) == want
+    s.on_camera(CameraStats(stamp=101.0, rate_hz=30.0, latency=0.02, latency_p95=0.03, static=True, noise_m=0.00031,
+                            noise_rad=0.0052), 101.5)  # fmt: skip
+    s.on_camera(CameraStats(stamp=103.0, rate_hz=30.0, latency=0.02, latency_p95=0.03), 103.5)  # moving again
+    assert s.camera_text(104.0).endswith("noise 0.31 mm / 0.0052 rad")  # the last figure measured
+    assert s.camera_text(110.0).startswith("stale: last report 6 s ago")
+    s.on_status(ControllerStatusMsg(stamp=104.0, state="running", estimator="ekf", poses_rejected=3,
+                                    estimator_reinits=1, poses_refused=2))  # fmt: skip
+    text = health_text(s, 104.0, 0)
+    assert 'id="wmr-camera"' in text and "29.9" not in text and "30.0 poses/s" in text
+    assert "ekf: 3 pose(s) refused by its gate, 1 re-init(s), 2 untrusted pose(s) refused" in text
+
+
 def test_sample_path_of_waypoints_spans_them() -> None:
     wp = make_trajectory("waypoints", t=[0, 4, 8], x=[0, 1, 2], y=[0, 1, 0])
     path = sample_path(wp, 50)
@@ -328,6 +349,45 @@ def test_the_form_s_path_is_previewed_until_a_run_goes_and_the_trail_starts_with
         assert not ui.scene.preview.visible and not ui.scene.preview_start.visible
         trail = s.trail(t + 1.3, 60.0, 50)
         assert trail[:, 0].min() == pytest.approx(0.10)  # nothing from before t0
+    finally:
+        server.stop()
+
+
+def test_the_run_form_shows_the_running_run_and_edits_stay_a_draft(tmp_path: Any) -> None:
+    """When a run goes (whoever started it), the Run form shows its trajectory, parameters, law
+    and gains, marked running; an edit then stays until another run starts."""
+    import types
+
+    import viser
+
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    try:
+        node: Any = types.SimpleNamespace(rejected={}, robot="form")
+        dash = Dashboard(node, DashboardConfig(runs_dir=tmp_path))
+        ui = Ui(server, dash)
+        s, t = dash.state, time.time()
+        ui.render(t)
+        assert 'data-running="0"' in ui.run_html.content
+        s.set_run({"t0": t, "trajectory": {"name": "eight", "amp_x": 0.8, "omega": 0.2},
+                   "controller": {"name": "kanayama", "kx": 4.0}})  # fmt: skip
+        s.on_status(ControllerStatusMsg(stamp=t + 0.5, state="running", trajectory="eight", controller="kanayama",
+                                        pose_stamp=t + 0.5, t_run=0.5))  # fmt: skip
+        ui.render(t + 0.6)
+        assert ui.traj_dd.value == "eight" and ui.traj_inputs["eight"]["amp_x"].value == 0.8
+        assert ui.traj_inputs["eight"]["omega"].value == 0.2 and ui.traj_folders["eight"].visible
+        assert ui.ctrl_dd.value == "kanayama" and ui.gain_inputs["kanayama"]["kx"].value == 4.0
+        assert 'data-running="1"' in ui.run_html.content and "eight (amp_x 0.8" in ui.run_html.content
+        ui.traj_inputs["eight"]["amp_x"].value = 0.5  # a draft
+        ui.render(t + 0.7)
+        assert ui.traj_inputs["eight"]["amp_x"].value == 0.5
+        s.set_run({"t0": t + 1, "trajectory": {"name": "circle", "radius": 0.7}, "controller": {"name": "dob"}})
+        s.on_status(ControllerStatusMsg(stamp=t + 1.5, state="running", trajectory="circle", controller="dob",
+                                        pose_stamp=t + 1.5, t_run=0.5))  # fmt: skip
+        ui.render(t + 1.6)
+        assert ui.traj_dd.value == "circle" and ui.traj_inputs["circle"]["radius"].value == 0.7
+        s.on_status(ControllerStatusMsg(stamp=t + 2, state="idle"))
+        ui.render(t + 2.1)
+        assert 'data-running="0"' in ui.run_html.content
     finally:
         server.stop()
 

@@ -216,6 +216,20 @@ def test_dashboard_drives_the_stack_from_the_browser(dashboard_stack: dict[str, 
             script = StartRequest(trajectory="circle", replace=True, run_id="script-1", origin="script")
             assert query_sync(dashboard_stack["session"], keys.key(ROBOT, "controller/start"), script, timeout=5).ok
             wait_until(lambda: status(page).get("runId") == "script-1", 10, "the script's run on the page")
+
+            # The page follows the robot: the form now shows the script's run, marked running.
+            def form_shows_the_scripts_run() -> bool:
+                marker = page.evaluate(
+                    "() => { const e = document.querySelector('#wmr-run'); return e ? {...e.dataset} : null }"
+                )
+                return (
+                    bool(marker)
+                    and marker.get("trajectory") == "circle"
+                    and page.get_by_label("Trajectory", exact=True).input_value() == "circle"
+                )
+
+            wait_until(form_shows_the_scripts_run, 10, "the Run form showing the script's circle")
+            assert "running" in page.locator("#wmr-run").inner_text()
             page.get_by_role("button", name="Start", exact=True).click(force=True)
             dialog = page.get_by_text("Replace the running run?")
             dialog.wait_for(timeout=10_000)

@@ -108,6 +108,9 @@ def gains(m: MachineState, req: SetGains, t: float) -> None:
     if run is None:
         _reply(m, False, f"no run is active ({m.state}): start one with controller/start and its controller_params")
         return
+    if not req.params:  # a read: the running run as it is (a dashboard learns a run started elsewhere)
+        _reply(m, True, state=m.state, changed=[], **run.to_dict())
+        return
     ctrl = with_gains(run, req.params, m.cfg.robot)
     if isinstance(ctrl, str):
         _reply(m, False, ctrl)
