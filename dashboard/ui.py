@@ -9,6 +9,7 @@ between frames. Both run on the dashboard's loop.
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from typing import Any
 
 from dashboard.callbacks import Callbacks
@@ -32,7 +33,8 @@ class Ui(Widgets):
         self.scene_held_until = 0.0  #: no scene updates before this time (see :meth:`hold_scene`)
         self.scene = Scene(server)
         self.form_run_version = -1  #: the run whose trajectory and gains the Run form was last set to
-        super().__init__(server, dash.tuning, float(dash.cfg.window_s))
+        self.listed_load = ""  #: the finished load test whose folder the Runs tab was refreshed for
+        super().__init__(server, dash.tuning, float(dash.cfg.window_s), Path(dash.cfg.runs_dir))
         self.callbacks = Callbacks(self, dash, self.hold_scene)
         self.callbacks.wire()
 
@@ -128,6 +130,9 @@ class Ui(Widgets):
         stats = load.stats
         self.progress.value = 100.0 * (stats.progress if stats is not None else 0.0) if load.phase != "done" else 100.0
         ready = load.phase == "done"
+        if ready and load.folder and load.folder != self.listed_load:
+            self.listed_load = load.folder
+            self.runs.refresh()  # the new load test's folder, in the Runs tab
         for btn, kind in ((self.dl_report, "report"), (self.dl_mcap, "mcap"), (self.dl_metrics, "metrics")):
             btn.disabled = not (ready and kind in load.files)
 

@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+from pathlib import Path
 from typing import Any
 
 from dashboard.charts import build_charts
+from dashboard.runs_tab import RunsTab
 from wmr.controllers import CONTROLLERS
 from wmr.disturbances import BUILTIN_PROFILES
 from wmr.trajectories import TRAJECTORIES
@@ -46,7 +48,7 @@ def gain_fields(controller: str, tuning: Tuning | None = None) -> dict[str, floa
 class Widgets:
     """Every GUI handle of the page, as attributes named for what they are."""
 
-    def __init__(self, server: Any, tuning: Tuning | None, window_s: float) -> None:
+    def __init__(self, server: Any, tuning: Tuning | None, window_s: float, runs_dir: Path) -> None:
         import viser
 
         self.waypoints: dict[str, Any] | None = None  #: t, x, y of the uploaded CSV
@@ -65,6 +67,8 @@ class Widgets:
             self._load_tab(gui)
         with tabs.add_tab("Health", viser.Icon.ACTIVITY_HEARTBEAT):
             self.health_html = gui.add_html("")
+        with tabs.add_tab("Runs", viser.Icon.FOLDER):
+            self.runs = RunsTab(gui, runs_dir)
         charts = gui.add_panel()
         with charts.add_tab("Charts", viser.Icon.CHART_LINE):
             self.window = gui.add_slider("Window (s)", min=5.0, max=120.0, step=5.0, initial_value=float(window_s))

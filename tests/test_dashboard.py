@@ -392,6 +392,55 @@ def test_the_run_form_shows_the_running_run_and_edits_stay_a_draft(tmp_path: Any
         server.stop()
 
 
+def test_the_runs_tab_lists_opens_and_compares_the_results_folder(tmp_path: Any) -> None:
+    """Every run in --runs-dir (a campaign's folder with runs inside too), newest first; Open
+    shows a run's report and per-loop table, Compare overlays the ticked runs; wrong use is
+    said in the tab."""
+    import json
+    import os
+    import types
+
+    import viser
+
+    from wmr.config import ExperimentConfig
+    from wmr.experiment import run_experiment
+
+    runs = tmp_path / "runs"
+    for i, (ctrl, where) in enumerate([("dob", "load-1"), ("kanayama", "campaign/kanayama")]):
+        cfg = ExperimentConfig(controller=ctrl, trajectory="circle", trajectory_params={"omega": 0.5},
+                               duration=30.0, settle_s=10.0)  # fmt: skip
+        run_experiment(cfg, runs / where, title=ctrl)
+        os.utime(runs / where / "metrics.json", (1e9 + i, 1e9 + i))  # the kanayama run is the newer
+    (runs / "notes").mkdir()  # not a run: left out
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    try:
+        node: Any = types.SimpleNamespace(rejected={}, robot="runs")
+        ui = Ui(server, Dashboard(node, DashboardConfig(runs_dir=runs)))
+        tab = ui.runs
+        assert [f.name for f in tab.boxes] == ["kanayama", "load-1"]
+        assert next(iter(tab.boxes.values())).label.startswith("campaign/kanayama (")
+        tab.compare()
+        assert "tick two runs or more" in tab.info_html.content and not tab.image.visible
+        for box in tab.boxes.values():
+            box.value = True
+        tab.compare()
+        assert tab.image.visible and tab.image.image.shape[0] > 300
+        assert "kanayama (kanayama circle)" in tab.info_html.content and "load-1 (dob circle)" in tab.info_html.content
+        tab.boxes[runs / "campaign" / "kanayama"].value = False
+        tab.open()
+        m = json.loads((runs / "load-1" / "metrics.json").read_text())
+        assert 'data-run="load-1"' in tab.info_html.content
+        assert f"{1000 * m['per_loop'][0]['rms_error_m']:.2f}" in tab.info_html.content
+        assert tab.image.visible and tab.image.image.shape[1] > 500  # its report.png
+        (runs / "load-1" / "timeseries.csv").write_text("nothing,useful\n")
+        tab.open()
+        assert "no t and e_norm columns" in tab.info_html.content
+        tab.refresh()  # a tick survives a refresh
+        assert tab.boxes[runs / "load-1"].value and not tab.boxes[runs / "campaign" / "kanayama"].value
+    finally:
+        server.stop()
+
+
 # --- wiring against a real router -------------------------------------------------------------
 
 ROBOT = "dashwire"
