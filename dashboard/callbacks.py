@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import html
 import tempfile
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -30,12 +31,14 @@ def client_of(event: Any) -> Any:
 
 class Callbacks:
     """The page's callbacks, wired to the widgets of ``ui`` and to its dashboard ``dash``;
-    ``hold_scene`` is called first thing when a command button is pressed."""
+    ``hold_scene`` is called first thing when a command button is pressed, ``csv`` makes the
+    charts' download."""
 
-    def __init__(self, ui: Widgets, dash: Dashboard, hold_scene: Callable[[], None]) -> None:
+    def __init__(self, ui: Widgets, dash: Dashboard, hold_scene: Callable[[], None], csv: Callable[[], str]) -> None:
         self.ui = ui
         self.dash = dash
         self.hold_scene = hold_scene
+        self.csv = csv  #: the charts' window as CSV text
 
     def command(self, act: Callable[[Any], None]) -> Callable[[Any], None]:
         """A command button's callback: hold the scene, then ``act(client)``."""
@@ -67,6 +70,7 @@ class Callbacks:
         u.dl_report.on_click(lambda e: self.download("report", client_of(e)))
         u.dl_mcap.on_click(lambda e: self.download("mcap", client_of(e)))
         u.dl_metrics.on_click(lambda e: self.download("metrics", client_of(e)))
+        u.csv_btn.on_click(lambda e: self.charts_csv(client_of(e)))
         d.on_reply = self.notify
 
     def trajectory_chosen(self, _: Any) -> None:
@@ -168,6 +172,14 @@ class Callbacks:
             client.add_notification("Download failed", f"{path}: {exc.strerror}", color="red", auto_close_seconds=8)
             return
         client.send_file_download(f"{Path(load.folder).name}-{path.name}", content, save_immediately=True)
+
+    def charts_csv(self, client: Any) -> None:
+        """The charts' window as a CSV file, to the tab that asked."""
+        if client is None:
+            return
+        text = self.csv()
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        client.send_file_download(f"charts-{stamp}.csv", text.encode(), save_immediately=True)
 
     def notify(self, command: str, reply: CommandReply, client: Any) -> None:
         """A refused command, as a notification to the tab that sent it."""

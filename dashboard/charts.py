@@ -142,4 +142,26 @@ def build_charts(gui: Any, window: float) -> dict[str, Any]:
     return out
 
 
-__all__ = ["CHART_SPECS", "ChartSpec", "axes", "build_charts", "scales", "series"]
+def charts_csv(data: dict[str, tuple[np.ndarray, ...]], now: float) -> str:
+    """The charts' data (one time grid, :meth:`DashboardState.charts` with ``raw``) as CSV: the
+    time before now and its epoch time, then one column per series named for its chart, label
+    and unit; empty where there was no data."""
+    keys = [k for k in CHART_SPECS if k in data]
+    x = data[keys[0]][0]
+    head = ["t_before_now_s", "epoch_s"]
+    cols: list[np.ndarray] = [x, x + now]
+    for k in keys:
+        spec = CHART_SPECS[k]
+        for line, y in zip(spec.lines, data[k][1:], strict=True):
+            unit = spec.right_unit if line["scale"] == "right" else spec.unit
+            label = str(line["label"]).replace(" (dashed)", "").replace(" (ms, right)", "").replace(" (Hz)", "")
+            head.append(f"{k}.{label.replace(' ', '_')} ({unit})")
+            cols.append(y)
+    fmts = ["{:.4f}", "{:.4f}"] + ["{:.9g}"] * (len(cols) - 2)  # times to 0.1 ms, epoch in full
+    rows = [",".join(head)]
+    for i in range(x.size):
+        rows.append(",".join("" if not np.isfinite(c[i]) else f.format(c[i]) for f, c in zip(fmts, cols, strict=True)))
+    return "\n".join(rows) + "\n"
+
+
+__all__ = ["CHART_SPECS", "ChartSpec", "axes", "build_charts", "charts_csv", "scales", "series"]

@@ -513,8 +513,12 @@ class DashboardState:
         t = self.poses.since(now - span)[:, 0]
         return t.size / span
 
-    def charts(self, now: float, window_s: float, points: int) -> dict[str, tuple[np.ndarray, ...]]:
-        """Every chart's data on one common time grid: x is seconds relative to ``now`` (<= 0)."""
+    def charts(self, now: float, window_s: float, points: int, raw: bool = False) -> dict[str, tuple[np.ndarray, ...]]:
+        """Every chart's data on one common time grid: x is seconds relative to ``now`` (<= 0).
+
+        ``raw``: as resampled, NaN where there was no data (for a CSV); else as uPlot takes it
+        (:func:`tidy`)."""
+        shape = (lambda x, ys: (x, *ys)) if raw else tidy
         grid = time_grid(now, window_s, points)
         x = grid - now
         gap = max(0.5, 2.5 * window_s / points)
@@ -526,11 +530,11 @@ class DashboardState:
         (rate,) = resample(self.pose_rate.since(grid[0] - gap), grid, gap)
         (lat,) = resample(self.latency.since(grid[0] - gap), grid, gap)
         return {
-            "error": tidy(x, (1000.0 * e1, 1000.0 * e2)),
-            "disturbance": tidy(x, (dh1, dh2, d1, d2)),
-            "wheels": tidy(x, (cr, cl, wr, wl)),
-            "timing": tidy(x, (rate, lat)),
-            "slip": tidy(x, (sv, sl, tv, tl)),
+            "error": shape(x, (1000.0 * e1, 1000.0 * e2)),
+            "disturbance": shape(x, (dh1, dh2, d1, d2)),
+            "wheels": shape(x, (cr, cl, wr, wl)),
+            "timing": shape(x, (rate, lat)),
+            "slip": shape(x, (sv, sl, tv, tl)),
         }
 
     def trail(self, now: float, seconds: float, points: int) -> np.ndarray:

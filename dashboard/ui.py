@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from dashboard.callbacks import Callbacks
-from dashboard.charts import CHART_SPECS, scales
+from dashboard.charts import CHART_SPECS, charts_csv, scales
 from dashboard.page_text import health_text, load_text, run_text, status_text
 from dashboard.scene import Scene
 from dashboard.service import Dashboard
@@ -34,8 +34,9 @@ class Ui(Widgets):
         self.scene = Scene(server)
         self.form_run_version = -1  #: the run whose trajectory and gains the Run form was last set to
         self.listed_load = ""  #: the finished load test whose folder the Runs tab was refreshed for
+        self.shown_at = time.time()
         super().__init__(server, dash.tuning, float(dash.cfg.window_s), Path(dash.cfg.runs_dir))
-        self.callbacks = Callbacks(self, dash, self.hold_scene)
+        self.callbacks = Callbacks(self, dash, self.hold_scene, self.charts_csv)
         self.callbacks.wire()
 
     @property
@@ -61,14 +62,20 @@ class Ui(Widgets):
         self.frame += 1
         cfg = self.dash.cfg
         window = float(self.window.value)
-        data = self.state.charts(now, window, cfg.chart_points)
+        frozen = bool(self.freeze_cb.value)
+        if not frozen:
+            self.shown_at = now  #: the charts show the window up to this time (a CSV is of it)
+        data = None if frozen else self.state.charts(now, window, cfg.chart_points)
         with self.server.atomic():
             self.status_html.content = status_text(self.state, now, self.frame)
             for key, handle in self.charts.items():
+                if data is None:
+                    break
                 if window != self.shown_window:
                     handle.scales = scales(window, CHART_SPECS[key])
                 handle.data = data[key]
-            self.shown_window = window
+            if data is not None:
+                self.shown_window = window
             # for tests and scripts that count frames: nothing an operator reads
             self.counter_html.content = (
                 f'<div id="wmr-frame" data-frame="{self.frame}" data-clients="{len(self.server.get_clients())}" '
@@ -109,6 +116,11 @@ class Ui(Widgets):
                 if isinstance(run.controller_params.get(k), (int, float)):
                     handle.value = float(run.controller_params[k])
             self.show_gains()
+
+    def charts_csv(self) -> str:
+        """The window the charts show (frozen or not) as CSV, from the data as received."""
+        window = float(self.shown_window)
+        return charts_csv(self.state.charts(self.shown_at, window, self.dash.cfg.chart_points, raw=True), self.shown_at)
 
     def render_status(self, now: float) -> None:
         """Between frames, when something a user waits for happened (a command's reply, a

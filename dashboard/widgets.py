@@ -72,6 +72,8 @@ class Widgets:
         charts = gui.add_panel()
         with charts.add_tab("Charts", viser.Icon.CHART_LINE):
             self.window = gui.add_slider("Window (s)", min=5.0, max=120.0, step=5.0, initial_value=float(window_s))
+            self.freeze_cb = gui.add_checkbox("Freeze the charts", False, hint="hold them as they are, to read them")
+            self.csv_btn = gui.add_button("Download the charts' window (CSV)", icon=viser.Icon.DOWNLOAD)
             self.counter_html = gui.add_html("")
             self.charts = build_charts(gui, window_s)
         gui.main_panel.dock_left()

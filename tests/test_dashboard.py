@@ -441,6 +441,42 @@ def test_the_runs_tab_lists_opens_and_compares_the_results_folder(tmp_path: Any)
         server.stop()
 
 
+def test_frozen_charts_hold_and_their_window_downloads_as_csv(tmp_path: Any) -> None:
+    import csv
+    import io
+    import types
+
+    import viser
+
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    try:
+        node: Any = types.SimpleNamespace(rejected={}, robot="csv")
+        dash = Dashboard(node, DashboardConfig(runs_dir=tmp_path, chart_points=100))
+        ui = Ui(server, dash)
+        s, t = dash.state, time.time()
+        for k in range(100):
+            s.on_status(ControllerStatusMsg(stamp=t - 5 + 0.05 * k, state="running", e1=0.001, e2=-0.002))
+        ui.render(t)
+        shown = np.array(ui.charts["error"].data[1])
+        ui.freeze_cb.value = True
+        for k in range(20):
+            s.on_status(ControllerStatusMsg(stamp=t + 0.05 * k, state="running", e1=0.009, e2=-0.002))
+        ui.render(t + 1.0)
+        assert np.array_equal(np.array(ui.charts["error"].data[1]), shown, equal_nan=True)  # held
+        rows = list(csv.DictReader(io.StringIO(ui.charts_csv())))
+        assert len(rows) == 100 and "error.e1 (mm)" in rows[0] and "timing.latency (ms)" in rows[0]
+        assert "disturbance.d1_true (m/s)" in rows[0] and "wheels.R_meas (rad/s)" in rows[0]
+        assert float(rows[-1]["t_before_now_s"]) <= 0 and float(rows[-1]["epoch_s"]) == pytest.approx(t, abs=0.2)
+        e1 = [float(r["error.e1 (mm)"]) for r in rows if r["error.e1 (mm)"]]
+        assert e1 and all(v == pytest.approx(1.0) for v in e1)  # the frozen window: none of the 9 mm after it
+        assert rows[0]["disturbance.d1_true (m/s)"] == ""  # no data: empty, not a filler
+        ui.freeze_cb.value = False
+        ui.render(t + 1.0)
+        assert np.nanmax(np.array(ui.charts["error"].data[1])) == pytest.approx(9.0)
+    finally:
+        server.stop()
+
+
 # --- wiring against a real router -------------------------------------------------------------
 
 ROBOT = "dashwire"
