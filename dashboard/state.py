@@ -409,7 +409,8 @@ class DashboardState:
             return f"stale: last report {now - self.bridge_arrival:.0f} s ago ({h.state})"
         text = f"{h.state}" + (f" ({h.error})" if h.error else "")
         text += (
-            f", rtt {h.rtt_ms:.1f} ms (max {h.rtt_max_ms:.1f}), {h.reconnects} reconnect(s), "
+            f", {h.frames_rx} frames in, {h.frames_tx} out, rtt {h.rtt_ms:.1f} ms (max {h.rtt_max_ms:.1f}), "
+            f"{h.reconnects} reconnect(s), "
             f"{h.crc_errors} CRC error(s), {h.watchdog_trips} watchdog trip(s), "
             f"{h.feedback_rejected} feedback frame(s) rejected, {h.commands_coalesced} set-point(s) coalesced"
         )

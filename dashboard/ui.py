@@ -14,6 +14,7 @@ from typing import Any
 
 from dashboard.callbacks import Callbacks
 from dashboard.charts import CHART_SPECS, charts_csv, scales
+from dashboard.map2d import map_svg
 from dashboard.page_text import health_text, load_text, run_text, status_text
 from dashboard.scene import Scene
 from dashboard.service import Dashboard
@@ -85,7 +86,12 @@ class Ui(Widgets):
             if self.frame % 3 == 0:
                 self.health_html.content = health_text(self.state, now, self.rejected())
             self.render_load()
-            if now >= self.next_scene and now >= self.scene_held_until:
+            view2d = bool(self.view2d_cb.value)
+            if self.map_html.visible != view2d:
+                self.map_html.visible = view2d
+            if view2d:  # no scene update at all: the tabs render no WebGL
+                self.map_html.content = map_svg(self.state, now, cfg.trail_s)
+            elif now >= self.next_scene and now >= self.scene_held_until:
                 self.next_scene = max(self.next_scene + 1.0 / cfg.scene_hz, now)
                 self.scene.render(self.state, now, cfg.trail_s)
 

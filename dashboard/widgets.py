@@ -60,6 +60,10 @@ class Widgets:
             self.estop_btn = gui.add_button("E-STOP", color="red", icon=viser.Icon.HAND_STOP)
             self.clear_btn = gui.add_button("Clear e-stop", icon=viser.Icon.CHECK)
             self.status_html = gui.add_html("")
+            self.view2d_cb = gui.add_checkbox(
+                "2D view (no 3D)", False, hint="a top-down map here instead of the 3D scene: no WebGL, light on a CPU"
+            )
+            self.map_html = gui.add_html("", visible=False)
         tabs = gui.add_tab_group()
         with tabs.add_tab("Run", viser.Icon.PLAYER_PLAY):
             self._run_tab(gui, tuning)

@@ -34,6 +34,7 @@ from wmr.messages import (
     ControllerStatusMsg,
     Empty,
     PoseMsg,
+    Reference,
     SimTruth,
     WheelCommandMsg,
     WheelState,
@@ -209,9 +210,10 @@ def test_the_link_is_what_the_bridge_reports() -> None:
     s = DashboardState()
     assert s.link_text(100.0).startswith("n/a")
     s.on_bridge(BridgeHealth(stamp=99.0, state="connected", rtt_ms=1.25, reconnects=2, crc_errors=3,
-                             feedback_rejected=4), now=99.5)  # fmt: skip
+                             feedback_rejected=4, frames_rx=500, frames_tx=120), now=99.5)  # fmt: skip
     text = s.link_text(100.0)
-    assert text.startswith("connected, rtt 1.2 ms") and "2 reconnect(s)" in text and "3 CRC error(s)" in text
+    assert text.startswith("connected, 500 frames in, 120 out, rtt 1.2 ms")
+    assert "2 reconnect(s)" in text and "3 CRC error(s)" in text
     assert "4 feedback frame(s) rejected" in text
     assert s.link_text(103.0).startswith("stale: last report 4 s ago (connected)")
 
@@ -473,6 +475,45 @@ def test_frozen_charts_hold_and_their_window_downloads_as_csv(tmp_path: Any) -> 
         ui.freeze_cb.value = False
         ui.render(t + 1.0)
         assert np.nanmax(np.array(ui.charts["error"].data[1])) == pytest.approx(9.0)
+    finally:
+        server.stop()
+
+
+def test_the_2d_view_draws_the_scene_as_svg_and_sends_no_scene_update(tmp_path: Any) -> None:
+    import re
+    import types
+
+    import viser
+
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    try:
+        node: Any = types.SimpleNamespace(rejected={}, robot="map")
+        dash = Dashboard(node, DashboardConfig(runs_dir=tmp_path, scene_hz=60.0))
+        ui = Ui(server, dash)
+        s, t = dash.state, time.time()
+        s.on_pose(PoseMsg(stamp=t, x=0.5, y=0.2, theta=0.3))
+        ui.render(t)
+        assert tuple(ui.robot.position[:2]) == pytest.approx((0.5, 0.2)) and not ui.map_html.visible
+        ui.view2d_cb.value = True
+        s.set_run({"t0": t, "trajectory": {"name": "circle", "radius": 1.0}, "controller": {"name": "dob"}})
+        s.on_status(ControllerStatusMsg(stamp=t + 0.1, state="running", trajectory="circle", pose_stamp=t + 0.1,
+                                        t_run=0.1))  # fmt: skip
+        for k in range(10):
+            s.on_pose(PoseMsg(stamp=t + 0.2 + 0.05 * k, x=0.9, y=0.05 * k, theta=1.5))
+        s.on_reference(Reference(stamp=t + 0.7, t_run=0.7, x=1.0, y=0.07, vx=0.0, vy=0.1))
+        ui.render(t + 0.8)
+        assert ui.map_html.visible and tuple(ui.robot.position[:2]) == pytest.approx((0.5, 0.2))  # no 3D update
+        svg = ui.map_html.content
+        assert svg.startswith('<div id="wmr-map"><svg') and svg.endswith("</svg></div>")
+        for cls in ("path", "trail", "desired", "robot"):
+            assert f'class="{cls}"' in svg, cls
+        path = re.search(r'class="path" points="([^"]+)"', svg)
+        assert path is not None
+        xs = [float(p.split(",")[0]) for p in path[1].split()]
+        assert min(xs) >= 0 and max(xs) <= 320 and max(xs) - min(xs) > 200  # the circle fills the view
+        ui.view2d_cb.value = False
+        ui.render(t + 1.0)
+        assert not ui.map_html.visible and tuple(ui.robot.position[:2]) == pytest.approx((0.9, 0.45))
     finally:
         server.stop()
 
