@@ -12,7 +12,9 @@ the browser test) and, while the robot runs the eight:
 - click-to-page latency of Start and E-STOP: the button is clicked in page A by script and
   the time until page A's status box shows the new state is measured in the page; the time
   until the controller's status says so on zenoh, and until page B shows it, is measured
-  against the click's wall-clock time (same machine).
+  against the click's wall-clock time (same machine);
+- Chromium's CPU per tab (all its processes, over the same window) with the 3D scene and with
+  the 2D view, the robot driving the eight, and their ratio.
 
 Goals (issue 6): >= 10 chart updates/s per client, CPU < 25 % of one core, action visible
 < 300 ms. Prints one JSON object; ``--out FILE`` also writes it.
@@ -95,6 +97,24 @@ def free_port() -> int:
 def cpu_seconds(pid: int) -> float:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def chromium_cpu_seconds() -> float:
+    """CPU seconds (user + system) of every Chromium process on this machine, so far."""
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0.0
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            exe = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[0]
+            if b"chromium" not in exe:
+                continue
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:  # gone meanwhile
+            continue
+        total += (int(fields[11]) + int(fields[12])) / tick
+    return total
 
 
 def wait_alive(session: zenoh.Session, service: str, timeout: float = 30.0) -> None:
@@ -239,6 +259,21 @@ def main() -> int:
                     starts.append(action(a_page, b_page, tap, "Start", "running"))
             for name, xs in (("start", starts), ("estop", estops)):
                 result[f"{name}_latency_ms"] = {k: summarise([x[k] for x in xs]) for k in xs[0]}
+            # Chromium's CPU with the 3D scene and with the 2D view (no WebGL), the robot driving:
+            # both tabs show the same view (the checkbox is the server's), so per tab is half.
+            action(a_page, b_page, tap, "Start", "running")
+            time.sleep(2.0)
+            views = {}
+            for view in ("3d", "2d"):
+                if view == "2d":
+                    a_page.get_by_label("2D view (no 3D)", exact=True).check(force=True)
+                    time.sleep(1.5)
+                c0, w0 = chromium_cpu_seconds(), time.monotonic()
+                time.sleep(a.seconds)
+                c1, w1 = chromium_cpu_seconds(), time.monotonic()
+                views[view] = 100.0 * (c1 - c0) / (w1 - w0) / len(pages)
+            result["chromium_cpu_percent_per_tab"] = views
+            result["chromium_cpu_2d_over_3d"] = views["2d"] / views["3d"] if views["3d"] > 0 else None
             browser.close()
         tap.sub.undeclare()
     finally:
