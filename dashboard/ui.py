@@ -99,7 +99,9 @@ class Ui(Widgets):
         """The Run form shows the run the controller runs: on connect, and whenever a run starts,
         wherever it was started. Edits after that are a draft until Start or Apply gains."""
         run, running = self.state.run, self.state.running
-        self.run_html.content = run_text(run if running else None)
+        text = run_text(run if running else None)
+        if text != self.run_html.content:  # a GUI update only when it changed
+            self.run_html.content = text
         if run is None or not running or run.traj is None or run.version == self.form_run_version:
             return
         self.form_run_version = run.version

@@ -88,6 +88,21 @@ def page_of(url: str) -> Iterator[Any]:
             browser.close()
 
 
+def keep(page: Any, name: str) -> None:
+    """With WMR_UPDATE_SCREENSHOT=1: the page as docs/images/dashboard-NAME.png (128 colours)."""
+    if os.environ.get("WMR_UPDATE_SCREENSHOT") != "1":
+        return
+    from PIL import Image  # matplotlib's dependency
+
+    with contextlib.suppress(Exception):  # a notification may be gone meanwhile
+        for i in range(page.locator("button.mantine-Notification-closeButton").count()):
+            page.locator("button.mantine-Notification-closeButton").nth(i).click(force=True)
+    shot = REPO / "docs" / "images" / f"dashboard-{name}.png"
+    page.screenshot(path=str(shot))
+    with Image.open(shot) as im:
+        im.convert("RGB").quantize(colors=128).save(shot, optimize=True)
+
+
 def dataset(page: Any, selector: str) -> dict[str, str]:
     got: dict[str, str] | None = page.evaluate(
         f"() => {{ const e = document.querySelector('{selector}'); return e ? {{...e.dataset}} : null }}"
@@ -121,6 +136,14 @@ def test_a_run_from_the_shell_shows_in_a_fresh_page(stack: dict[str, Any], tmp_p
             # now and then): printed here, 0.7 s on a quiet machine, 4 s once on a busy one.
             print(f"a run from the shell in a fresh page's form after {time.monotonic() - opened:.2f} s")
             assert "running" in page.locator("#wmr-run").inner_text()
+            keep(page, "run")
+            # the 2D view: the map in the Robot box, drawn from the same state
+            page.get_by_label("2D view (no 3D)", exact=True).check(force=True)
+            page.locator("#wmr-map svg polyline.path").wait_for(timeout=10_000)
+            assert page.locator("#wmr-map svg polygon.robot").count() == 1
+            time.sleep(1.0)
+            keep(page, "2d")
+            page.get_by_label("2D view (no 3D)", exact=True).uncheck(force=True)
     finally:
         live.send_signal(signal.SIGINT)
         try:
@@ -144,6 +167,7 @@ def test_the_health_tab_shows_the_bridge_connected_with_frames(stack: dict[str, 
 
         wait_until(connected_with_frames, 20, "the bridge connected, frames counted, in the Health tab")
         assert page.locator("#wmr-link").is_visible()
+        keep(page, "health")
 
 
 def test_the_runs_tab_lists_the_cli_runs_and_compares_two(stack: dict[str, Any]) -> None:
@@ -170,3 +194,4 @@ def test_the_runs_tab_lists_the_cli_runs_and_compares_two(stack: dict[str, Any])
             px = np.asarray(im.convert("RGB")).reshape(-1, 3).astype(int)
         for rgb in ((31, 119, 180), (255, 127, 14)):
             assert (np.abs(px - rgb).sum(axis=1) < 60).sum() > 50, rgb
+        keep(page, "runs")
