@@ -124,6 +124,38 @@ def status_text(s: DashboardState, now: float, frame: int) -> str:
     )
 
 
+def link_text(s: DashboardState, now: float) -> str:
+    """The serial link as the motor bridge reports it, in words ("n/a" without a bridge)."""
+    h = s.bridge
+    if h is None:
+        return "n/a (no bridge/health heard)"
+    if now - s.bridge_arrival > 2.0:
+        return f"stale: last report {now - s.bridge_arrival:.0f} s ago ({h.state})"
+    text = f"{h.state}" + (f" ({h.error})" if h.error else "")
+    text += (
+        f", {h.frames_rx} frames in, {h.frames_tx} out, rtt {h.rtt_ms:.1f} ms (max {h.rtt_max_ms:.1f}), "
+        f"{h.reconnects} reconnect(s), "
+        f"{h.crc_errors} CRC error(s), {h.watchdog_trips} watchdog trip(s), "
+        f"{h.feedback_rejected} feedback frame(s) rejected, {h.commands_coalesced} set-point(s) coalesced"
+    )
+    return text
+
+
+def camera_text(s: DashboardState, now: float) -> str:
+    """The camera as vision measures it, in words ("n/a" without vision/stats)."""
+    c = s.camera
+    if c is None:
+        return "n/a (no vision/stats heard: poses from the simulator, or no vision service)"
+    words = f"{c.rate_hz:.1f} poses/s, latency {1000 * c.latency:.0f} ms (p95 {1000 * c.latency_p95:.0f} ms)"
+    if s.camera_noise is not None:
+        words += f", noise {1000 * s.camera_noise[0]:.2f} mm / {s.camera_noise[1]:.4f} rad"
+    else:
+        words += ", noise: measured once the marker stands still"
+    if now - s.camera_arrival > 5.0:
+        words = f"stale: last report {now - s.camera_arrival:.0f} s ago ({words})"
+    return words
+
+
 def health_text(s: DashboardState, now: float, rejected: int) -> str:
     """The Health tab: each service alive or absent (and since when), the link, the message counts."""
     rows = []
@@ -149,8 +181,8 @@ def health_text(s: DashboardState, now: float, rejected: int) -> str:
         '<div id="wmr-health" style="font-size:13px"><table style="width:100%">'
         + "".join(rows)
         + f'<tr id="wmr-link" data-state="{link_state}"><td>link (motor bridge)</td>'
-        f"<td colspan=2>{html.escape(s.link_text(now))}</td></tr>"
-        f'<tr id="wmr-camera"><td>camera (vision)</td><td colspan=2>{html.escape(s.camera_text(now))}</td></tr>'
+        f"<td colspan=2>{html.escape(link_text(s, now))}</td></tr>"
+        f'<tr id="wmr-camera"><td>camera (vision)</td><td colspan=2>{html.escape(camera_text(s, now))}</td></tr>'
         f'<tr id="wmr-estimator"><td>estimator</td><td colspan=2>{html.escape(est)}</td></tr></table>'
         f"<div style='color:#868e96;font-size:12px;margin-top:6px'>{s.messages} messages in, "
         f"{rejected} rejected as invalid</div></div>"

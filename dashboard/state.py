@@ -386,36 +386,6 @@ class DashboardState:
         if c.static:  # the noise is measured only while the marker stands still: keep the last figure
             self.camera_noise = (c.noise_m, c.noise_rad)
 
-    def camera_text(self, now: float) -> str:
-        """The camera as vision measures it, in words ("n/a" without vision/stats)."""
-        c = self.camera
-        if c is None:
-            return "n/a (no vision/stats heard: poses from the simulator, or no vision service)"
-        words = f"{c.rate_hz:.1f} poses/s, latency {1000 * c.latency:.0f} ms (p95 {1000 * c.latency_p95:.0f} ms)"
-        if self.camera_noise is not None:
-            words += f", noise {1000 * self.camera_noise[0]:.2f} mm / {self.camera_noise[1]:.4f} rad"
-        else:
-            words += ", noise: measured once the marker stands still"
-        if now - self.camera_arrival > 5.0:
-            words = f"stale: last report {now - self.camera_arrival:.0f} s ago ({words})"
-        return words
-
-    def link_text(self, now: float) -> str:
-        """The serial link as the motor bridge reports it, in words ("n/a" without a bridge)."""
-        h = self.bridge
-        if h is None:
-            return "n/a (no bridge/health heard)"
-        if now - self.bridge_arrival > 2.0:
-            return f"stale: last report {now - self.bridge_arrival:.0f} s ago ({h.state})"
-        text = f"{h.state}" + (f" ({h.error})" if h.error else "")
-        text += (
-            f", {h.frames_rx} frames in, {h.frames_tx} out, rtt {h.rtt_ms:.1f} ms (max {h.rtt_max_ms:.1f}), "
-            f"{h.reconnects} reconnect(s), "
-            f"{h.crc_errors} CRC error(s), {h.watchdog_trips} watchdog trip(s), "
-            f"{h.feedback_rejected} feedback frame(s) rejected, {h.commands_coalesced} set-point(s) coalesced"
-        )
-        return text
-
     def on_reference(self, r: Reference) -> None:
         self.messages += 1
         self.latest_ref = r

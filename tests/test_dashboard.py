@@ -205,33 +205,34 @@ def test_an_interrupted_load_test_says_how_long_it_ran_and_errors_name_the_butto
 
 
 def test_the_link_is_what_the_bridge_reports() -> None:
+    from dashboard.page_text import link_text
     from wmr.messages import BridgeHealth
 
     s = DashboardState()
-    assert s.link_text(100.0).startswith("n/a")
+    assert link_text(s, 100.0).startswith("n/a")
     s.on_bridge(BridgeHealth(stamp=99.0, state="connected", rtt_ms=1.25, reconnects=2, crc_errors=3,
                              feedback_rejected=4, frames_rx=500, frames_tx=120), now=99.5)  # fmt: skip
-    text = s.link_text(100.0)
+    text = link_text(s, 100.0)
     assert text.startswith("connected, 500 frames in, 120 out, rtt 1.2 ms")
     assert "2 reconnect(s)" in text and "3 CRC error(s)" in text
     assert "4 feedback frame(s) rejected" in text
-    assert s.link_text(103.0).startswith("stale: last report 4 s ago (connected)")
+    assert link_text(s, 103.0).startswith("stale: last report 4 s ago (connected)")
 
 
 def test_the_health_tab_shows_the_camera_and_the_estimator() -> None:
-    from dashboard.page_text import health_text
+    from dashboard.page_text import camera_text, health_text
     from wmr.messages import CameraStats
 
     s = DashboardState()
-    assert s.camera_text(100.0).startswith("n/a")
+    assert camera_text(s, 100.0).startswith("n/a")
     s.on_camera(CameraStats(stamp=99.0, poses=60, rate_hz=29.9, latency=0.021, latency_p95=0.034, window=2.0), 99.5)
     want = "29.9 poses/s, latency 21 ms (p95 34 ms), noise: measured once the marker stands still"
-    assert s.camera_text(100.0) == want
+    assert camera_text(s, 100.0) == want
     s.on_camera(CameraStats(stamp=101.0, rate_hz=30.0, latency=0.02, latency_p95=0.03, static=True, noise_m=0.00031,
                             noise_rad=0.0052), 101.5)  # fmt: skip
     s.on_camera(CameraStats(stamp=103.0, rate_hz=30.0, latency=0.02, latency_p95=0.03), 103.5)  # moving again
-    assert s.camera_text(104.0).endswith("noise 0.31 mm / 0.0052 rad")  # the last figure measured
-    assert s.camera_text(110.0).startswith("stale: last report 6 s ago")
+    assert camera_text(s, 104.0).endswith("noise 0.31 mm / 0.0052 rad")  # the last figure measured
+    assert camera_text(s, 110.0).startswith("stale: last report 6 s ago")
     s.on_status(ControllerStatusMsg(stamp=104.0, state="running", estimator="ekf", poses_rejected=3,
                                     estimator_reinits=1, poses_refused=2))  # fmt: skip
     text = health_text(s, 104.0, 0)
