@@ -191,6 +191,10 @@ def test_dashboard_drives_the_stack_from_the_browser(dashboard_stack: dict[str, 
                 assert y_axis["label"] and y_axis["label"] in c["title"] and len(y_axis["values"]) >= 3, c
                 assert len(set(c["strokes"])) == len(c["strokes"]), c  # no two series alike in the legend
                 assert all("(dashed)" in lab for lab in c["labels"] if "true" in lab or "meas" in lab), c
+            # a negative tick carries its minus: the disturbance chart always spans -0.01..0.01 m/s
+            disturbance = next(c for c in charts if c["title"].startswith("disturbance"))
+            negative = [v for v in disturbance["axes"][1]["values"] if v.startswith("-")]
+            assert negative and all(float(v) < 0 for v in negative), disturbance
             timing = next(c for c in charts if c["title"].startswith("camera"))
             assert [a["label"] for a in timing["axes"]] == ["s before now", "Hz", "ms"]
             assert timing["axes"][2]["side"] == 1  # latency on its own axis, on the right
@@ -291,6 +295,13 @@ def test_dashboard_drives_the_stack_from_the_browser(dashboard_stack: dict[str, 
             assert {"run.mcap", "report.png", "metrics.json", "config.json", "timeseries.csv"} <= {
                 p.name for p in folders[0].iterdir()
             }
+            if os.environ.get("WMR_UPDATE_SCREENSHOT") == "1":
+                from PIL import Image  # matplotlib's dependency
+
+                out = REPO / "docs" / "images" / "dashboard-load.png"
+                page.screenshot(path=str(out))
+                with Image.open(out) as im:
+                    im.convert("RGB").quantize(colors=128).save(out, optimize=True)
         finally:
             browser.close()
         tap.close()
