@@ -267,7 +267,7 @@ def cmd_tune(a: argparse.Namespace) -> int:
     try:
         best, ref, _ = tune(
             setup, samples=a.samples, rounds=a.rounds, per_round=a.per_round, seed=a.seed, jobs=a.jobs,
-            log=log, on_best=on_best,
+            cluster=a.cluster, log=log, on_best=on_best,
         )  # fmt: skip
     except KeyboardInterrupt:
         print(f"\nwmr tune: interrupted; the best setting so far is in {out}" if out.exists() else "", file=sys.stderr)
@@ -536,7 +536,10 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--rounds", type=int, default=3, help="rounds of local search around the best (default 3)")
     tu.add_argument("--per-round", type=int, default=8, help="settings per round (default 8)")
     tu.add_argument("--seed", type=int, default=0, help="seed of the search (default 0)")
-    tu.add_argument("--jobs", type=int, default=None, help="worker processes (default: every core)")
+    tu.add_argument("--jobs", type=int, default=None, help="worker processes (default: every core, at most 8)")
+    tu.add_argument(
+        "--cluster", metavar="ADDRESS", help="run the search's simulations on this Dask scheduler (tcp://host:8786)"
+    )
     tu.add_argument("--out", required=True, help="TOML file to write")
     tu.add_argument("--force", action="store_true", help="replace --out if it exists")
     tu.add_argument("--quiet", "-q", action="store_true", help="no progress lines")

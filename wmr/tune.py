@@ -17,17 +17,17 @@ The result is a TOML of experiment settings (``controller``, ``controller_params
 
 from __future__ import annotations
 
+import contextlib
 import math
-import os
 import random
 from collections.abc import Callable, Iterable
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from wmr.config import ExperimentConfig
 from wmr.errors import ConfigError
+from wmr.executor import Executor, JobError, default_jobs, open_executor
 from wmr.metrics import compute_metrics
 from wmr.params import DEFAULT_ROBOT
 from wmr.sim import simulate
@@ -160,7 +160,7 @@ def summarise(ms: list[dict[str, Any]]) -> dict[str, float]:
     }
 
 
-def run_trials(points: list[dict[str, float]], setup: TuneSetup, pool: Any) -> list[Trial]:
+def run_trials(points: list[dict[str, float]], setup: TuneSetup, executor: Executor) -> list[Trial]:
     trials = [Trial(p, settings_of(p, setup)) for p in points]
     jobs = [
         ({**setup.base(), **tr.settings}, traj, tparams, seed)
@@ -168,7 +168,14 @@ def run_trials(points: list[dict[str, float]], setup: TuneSetup, pool: Any) -> l
         for _, traj, tparams, _ in COURSES
         for seed in setup.seeds
     ]
-    results = list(pool.map(evaluate, jobs)) if pool is not None else [evaluate(j) for j in jobs]
+    results: list[dict[str, Any]] = [{} for _ in jobs]
+    try:
+        with contextlib.closing(executor.imap_unordered(evaluate, enumerate(jobs))) as done:  # closing cancels
+            for i, metrics in done:
+                results[i] = metrics
+    except JobError as err:
+        settings, traj, _, seed = jobs[err.key]
+        err.reraise(f"wmr tune: the {traj} run, seed {seed}, of {settings['controller_params']}")
     per = len(COURSES) * len(setup.seeds)
     for i, tr in enumerate(trials):
         chunk = results[i * per : (i + 1) * per]
@@ -208,14 +215,18 @@ def tune(
     per_round: int = 8,
     seed: int = 0,
     jobs: int | None = None,
+    cluster: str | None = None,
     log: Callable[[str], None] = print,
     on_best: Callable[[Trial, Trial], None] | None = None,
 ) -> tuple[Trial, Trial, list[Trial]]:
-    """Search :data:`SPACE`; returns (best, defaults, every trial). ``on_best`` sees each new best."""
+    """Search :data:`SPACE`; returns (best, defaults, every trial). ``on_best`` sees each new best.
+
+    The runs go to ``jobs`` local processes (default: the cores this process may use, at most 8)
+    or to the Dask scheduler at ``cluster`` (:func:`wmr.executor.open_executor`); the result does
+    not depend on which.
+    """
     rng = random.Random(seed)
-    workers = jobs or min(os.cpu_count() or 1, 8)
-    pool = ProcessPoolExecutor(workers) if workers > 1 else None
-    try:
+    with open_executor(jobs or min(default_jobs(), 8), cluster) as pool:
         (ref,) = run_trials([dict(DEFAULTS)], setup, pool)
         log(f"defaults: cost {ref.cost:.3g} {_fmt_figures(ref)}")
         # The defaults retuned for a noisy camera are a good first guess: include them.
@@ -240,9 +251,6 @@ def tune(
             log(f"round {k + 1}/{rounds}: best cost {best.cost:.3g} {_fmt_figures(best)}")
             scale *= 0.6
         return best, ref, every
-    finally:
-        if pool is not None:
-            pool.shutdown(cancel_futures=True)
 
 
 def _fmt_figures(tr: Trial) -> str:
