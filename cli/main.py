@@ -36,9 +36,13 @@ examples:
   wmr campaign run experiments/noise.toml --out runs/noise          # 5 seeds per cell: mean and spread
   wmr campaign run experiments/paper.toml --out runs/live --live    # through `wmr up`, in real time
 
+  wmr campaign run experiments/paper.toml --out runs/paper --jobs 1  # one run at a time
+  wmr campaign run experiments/paper.toml --out runs/paper --cluster tcp://host:8786  # on a Dask cluster
+
 An interrupted campaign (Ctrl-C, kill, a crash) resumes when the same command runs again: finished
 runs are kept and skipped; --force redoes them. Writes one folder per run, summary.md, summary.json
-and comparison.png (steady error against payload per controller) into --out.
+and comparison.png (steady error against payload per controller) into --out. Offline runs go in
+parallel on every core (--jobs) or on a cluster (--cluster); the results are the same.
 """
 
 
@@ -200,25 +204,47 @@ def cmd_experiment(a: argparse.Namespace) -> int:
 
 def cmd_campaign_run(a: argparse.Namespace) -> int:
     from wmr.campaign import check_campaign_dir, load_campaign, run_campaign
+    from wmr.executor import default_jobs, open_executor
 
     campaign = load_campaign(Path(a.file))
     out = Path(a.out)
     mode = "live" if a.live else "offline"
-    check_campaign_dir(out, campaign, mode, a.force)  # before connecting to a stack
+    if a.jobs is not None and a.jobs < 1:
+        raise ConfigError(f"--jobs must be at least 1, got {a.jobs}")
+    check_campaign_dir(out, campaign, mode, a.force)  # before connecting to a stack or a cluster
+    # --cluster wins over the file's [cluster]; an explicit --jobs runs here even if the file names one.
+    cluster = a.cluster or (campaign.cluster if a.jobs is None else "")
+    jobs = min(default_jobs() if a.jobs is None else a.jobs, len(campaign.runs))
+    if a.live:
+        asked = [f"--jobs {a.jobs}"] * (a.jobs not in (None, 1)) + [f"--cluster {a.cluster}"] * bool(a.cluster)
+        if asked:
+            print(f"wmr: a live campaign goes one run at a time through the stack; ignoring {', '.join(asked)}",
+                  file=sys.stderr)  # fmt: skip
+        cluster, jobs = "", 1
+    elif cluster and a.jobs is not None:
+        print("wmr: --jobs is ignored with --cluster (the cluster's workers run the runs)", file=sys.stderr)
+    elif campaign.cluster and not cluster:
+        print(f"wmr: --jobs {a.jobs}: running here, not on the file's cluster {campaign.cluster}", file=sys.stderr)
     _sigterm_as_interrupt()  # `kill` or `docker stop` ends a campaign the way Ctrl-C does
     kw: dict[str, Any] = {"force": a.force, "progress": not a.quiet, "report": not a.no_report, "mode": mode}
+    parallel = bool(cluster) or jobs > 1
     try:
         if a.live:
             from cli.live import LiveRunner
 
             with LiveRunner(a.connect, a.robot, quiet=a.quiet) as runner:
                 rows = run_campaign(campaign, out, runner=runner, **kw)
+        elif parallel:
+            source = "--cluster" if a.cluster else f"{campaign.source}: [cluster] address"
+            with open_executor(jobs, cluster or None, source) as executor:  # a bad address: ConfigError here
+                rows = run_campaign(campaign, out, executor=executor, **kw)
         else:
             rows = run_campaign(campaign, out, **kw)
     except KeyboardInterrupt:
         kept = "kept as recorded" if a.live else "discarded"
+        unfinished = "the unfinished runs were" if parallel else "the unfinished one was"
         print(
-            f"\nwmr: interrupted; finished runs are in {out}/ (the unfinished one was {kept}); "
+            f"\nwmr: interrupted; finished runs are in {out}/ ({unfinished} {kept}); "
             "run the same command again to resume",
             file=sys.stderr,
         )
@@ -502,6 +528,18 @@ def build_parser() -> argparse.ArgumentParser:
     cr.add_argument("--force", action="store_true", help="redo every run, even those already finished in --out")
     cr.add_argument("--no-report", action="store_true", help="skip report.png for each run and comparison.png")
     cr.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    cr.add_argument(
+        "--jobs",
+        type=int,
+        metavar="N",
+        help="offline runs at once in worker processes (default: the cores this process may use; 1 = one by one)",
+    )
+    cr.add_argument(
+        "--cluster",
+        metavar="ADDRESS",
+        help="send the offline runs to this Dask scheduler, e.g. tcp://host:8786 (wins over the file's [cluster]); "
+        "the results come back and are written here",
+    )
     _live_group(cr, "live campaigns", "run every experiment through the stack started by `wmr up`")
     cr.set_defaults(func=cmd_campaign_run)
 

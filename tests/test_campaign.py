@@ -345,7 +345,8 @@ def test_interrupted_process_then_rerun_completes_without_repeating_or_corruptin
     tmp_path: Path, wmr: WmrRunner, how: signal.Signals
 ) -> None:
     (tmp_path / "c.toml").write_text(THREE.format(duration=150.0))  # about a second of wall time each
-    proc = popen_wmr("campaign", "run", "c.toml", "--out", "out", "--no-report", "-q", cwd=tmp_path)
+    # One run at a time: its half-written folder is in out/ (tests/test_campaign_parallel.py: --jobs 2).
+    proc = popen_wmr("campaign", "run", "c.toml", "--out", "out", "--no-report", "-q", "--jobs", "1", cwd=tmp_path)
     out = tmp_path / "out"
     try:
         # Mid-way: the first run is in place and the second one is being written.
@@ -381,7 +382,7 @@ def test_interrupted_process_then_rerun_completes_without_repeating_or_corruptin
 
 def test_two_processes_never_write_one_campaign_folder(tmp_path: Path, wmr: WmrRunner) -> None:
     (tmp_path / "c.toml").write_text(THREE.format(duration=150.0))
-    proc = popen_wmr("campaign", "run", "c.toml", "--out", "out", "--no-report", "-q", cwd=tmp_path)
+    proc = popen_wmr("campaign", "run", "c.toml", "--out", "out", "--no-report", "-q", "--jobs", "1", cwd=tmp_path)
     try:
         wait_until(lambda: bool(leftovers(tmp_path / "out")), 60, "first run started")
         second = wmr("campaign", "run", "c.toml", "--out", "out", "-q")

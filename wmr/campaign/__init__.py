@@ -17,6 +17,8 @@ File format (see ``experiments/paper.toml``)::
     controller = ["dob", "nodob"]
     [[runs]]              # optional extra single runs (overrides on the defaults)
     trajectory = "square"
+    [cluster]             # optional: send the runs to this Dask scheduler (--cluster wins)
+    address = "tcp://host:8786"
 
 ``[[matrix]]`` (an array of tables) gives several matrices; ``name = "load"`` in one puts
 ``load_`` before its folder names. Besides the ExperimentConfig fields every table takes
@@ -31,6 +33,10 @@ every run. ``summary.json`` and ``summary.md`` are rewritten after every run; ru
 differ only in their seed form a *cell* with mean and spread; ``comparison.png`` plots the
 steady error against the payload per controller. A campaign that varies the camera (its
 latency or its noise) also gets ``robustness.png``, a map of the figures over latency and noise.
+
+Offline runs can go in parallel (an executor of :mod:`wmr.executor`: local worker processes or
+a Dask cluster); the workers send each run's files back and this process writes the folders and
+the summaries, which are the same as a serial campaign's (wall times aside).
 """
 
 from wmr.campaign.plan import Campaign, PlannedRun, load_campaign
@@ -41,8 +47,10 @@ from wmr.campaign.run import (
     check_campaign_dir,
     finished_metrics,
     offline_runner,
+    place_run,
     planned_config,
     run_campaign,
+    run_to_files,
 )
 from wmr.campaign.summary import CELL_METRICS, cell_stats, cell_table, loop_table, summary_table, write_summary
 from wmr.controllers import controller_label
@@ -66,9 +74,11 @@ __all__ = [
     "loop_table",
     "noise_label",
     "offline_runner",
+    "place_run",
     "planned_config",
     "robustness_map",
     "run_campaign",
+    "run_to_files",
     "summary_table",
     "write_summary",
 ]

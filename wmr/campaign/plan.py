@@ -20,7 +20,7 @@ from wmr.errors import ConfigError
 
 _FIELDS = {f.name for f in dataclasses.fields(ExperimentConfig)} - {"robot", "motor", "inner_loop"}
 _LOOP_KEYS = {"loops", "settle_loops"}
-_TOP_KEYS = {"description", "defaults", "matrix", "runs", "repetitions"}
+_TOP_KEYS = {"description", "defaults", "matrix", "runs", "repetitions", "cluster"}
 
 
 @dataclass(frozen=True)
@@ -41,6 +41,7 @@ class Campaign:
     description: str
     runs: tuple[PlannedRun, ...]
     repetitions: int = 1
+    cluster: str = ""  #: ``[cluster] address``: the Dask scheduler to send the runs to ("" = none)
 
 
 def _label(key: str, value: Any) -> str:
@@ -143,6 +144,19 @@ def _plan_matrix(source: str, where: str, block: dict[str, Any], defaults: dict[
     return planned
 
 
+def _cluster_address(source: str, table: Any) -> str:
+    """``[cluster]``'s ``address`` (a Dask scheduler, e.g. ``tcp://host:8786``)."""
+    if not isinstance(table, dict):
+        raise ConfigError(f'{source}: cluster must be a table, e.g. [cluster] address = "tcp://host:8786"')
+    unknown = set(table) - {"address"}
+    if unknown:
+        raise ConfigError(f"{source}: cluster: unknown keys {sorted(unknown)}; allowed: ['address']")
+    address = table.get("address")
+    if not isinstance(address, str) or not address.strip():
+        raise ConfigError(f'{source}: cluster.address must be an address like "tcp://host:8786", got {address!r}')
+    return address.strip()
+
+
 def load_campaign(path: str | Path) -> Campaign:
     """Parse and fully validate a campaign file (every run resolves) before anything runs."""
     path = Path(path)
@@ -203,4 +217,5 @@ def load_campaign(path: str | Path) -> Campaign:
             resolve(p.config)
         except ConfigError as exc:
             raise ConfigError(f"{source}: run {p.name}: {exc}") from None
-    return Campaign(source, str(data.get("description", "")), tuple(planned), reps)
+    cluster = _cluster_address(source, data["cluster"]) if "cluster" in data else ""
+    return Campaign(source, str(data.get("description", "")), tuple(planned), reps, cluster)

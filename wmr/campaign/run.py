@@ -13,14 +13,15 @@ import json
 import shutil
 import sys
 from collections.abc import Callable, Iterator, Mapping
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 from wmr.campaign.plan import Campaign, PlannedRun
 from wmr.campaign.summary import write_atomic, write_summary
-from wmr.config import ExperimentConfig, resolve
+from wmr.config import ExperimentConfig, Resolved, resolve
 from wmr.errors import ConfigError
-from wmr.experiment import json_ready, run_experiment
+from wmr.executor import Executor, JobError, SerialExecutor
+from wmr.experiment import json_ready, run_experiment, staged_dir
 
 MANIFEST = "campaign.json"
 #: Runs one planned run into the given (new or replaceable) folder and returns its metrics.
@@ -32,6 +33,39 @@ LIVE_FIXED = ("control_hz", "physics_hz", "pose_noise_m", "pose_noise_rad", "pos
 def offline_runner(p: PlannedRun, folder: Path, report: bool) -> dict[str, Any]:
     """The default runner: simulate faster than real time (:func:`wmr.experiment.run_experiment`)."""
     return run_experiment(p.config, folder, force=True, report=report)
+
+
+#: What a worker sends back for one run: its metrics and its folder's files, {relative path: bytes}.
+RunFiles = tuple[dict[str, Any], dict[str, bytes]]
+
+
+def run_to_files(job: tuple[Resolved, bool]) -> RunFiles:
+    """One offline run in a worker process, here or on a cluster: ``(metrics, files)``.
+
+    ``job`` is the resolved configuration and whether to draw report.png. The run goes into a
+    temporary folder (on a cluster the worker's disk is not the campaign's), whose files are read
+    back and the folder deleted; :func:`place_run` writes them where the campaign is.
+    """
+    import tempfile
+
+    rs, report = job
+    with tempfile.TemporaryDirectory(prefix="wmr-run-") as tmp:
+        folder = Path(tmp) / "run"
+        metrics = run_experiment(rs, folder, force=True, report=report)
+        files = {f.relative_to(folder).as_posix(): f.read_bytes() for f in sorted(folder.rglob("*")) if f.is_file()}
+    return metrics, files
+
+
+def place_run(folder: Path, files: Mapping[str, bytes]) -> None:
+    """Write a run's files (from :func:`run_to_files`) as ``folder``, complete or not at all."""
+    with staged_dir(folder, force=True) as tmp:
+        for name, data in files.items():
+            rel = PurePosixPath(name)
+            if rel.is_absolute() or not rel.parts or ".." in rel.parts:
+                raise ConfigError(f"{folder}: a worker sent a file named {name!r}, outside its run folder")
+            path = tmp.joinpath(*rel.parts)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(data)
 
 
 def planned_config(p: PlannedRun) -> dict[str, Any]:
@@ -126,6 +160,7 @@ def run_campaign(
     runner: Runner = offline_runner,
     mode: str = "offline",
     log: Callable[[str], None] | None = None,
+    executor: Executor | None = None,
 ) -> list[dict[str, Any]]:
     """Run every planned run into ``out/<name>/``; write ``summary.json``, ``summary.md``, ``comparison.png``.
 
@@ -135,8 +170,17 @@ def run_campaign(
     configuration are skipped (``force`` redoes them). On Ctrl-C the finished runs stay, the
     summary of what finished is written (marked interrupted) and KeyboardInterrupt is re-raised.
     Raises ConfigError before running anything if ``out`` cannot be used.
+
+    With an ``executor`` of several workers (:func:`wmr.executor.open_executor`: local processes
+    or a Dask cluster) the runs go in parallel, offline only: each worker sends its run's files
+    back (:func:`run_to_files`) and this process writes them into ``out/<name>/`` and the
+    summaries (rows in the plan's order, whatever order the runs finish in). ``on_run`` is called
+    as each run finishes. On Ctrl-C the runs not finished are cancelled and leave nothing.
     """
     log = log or (lambda text: print(text, file=sys.stderr))
+    parallel = executor is not None and not isinstance(executor, SerialExecutor)
+    if parallel and (mode != "offline" or runner is not offline_runner):
+        raise ValueError("parallel campaigns are offline only (a live run goes through the one stack)")
     check_campaign_dir(out, campaign, mode, force)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -180,6 +224,9 @@ def run_campaign(
         bar.update(len(done))
         interrupted = False
         try:
+            if parallel:
+                assert executor is not None
+                _run_parallel(campaign, out, executor, report, done, bar, on_run, log)
             for p in campaign.runs:
                 if p.name in done:
                     continue
@@ -187,7 +234,13 @@ def run_campaign(
                 if (folder / "run.mcap").exists():  # a live run to redo (interrupted, or planned differently)
                     log(f"{p.name}: the earlier recording is kept as {_set_aside(folder).name}/")
                 bar.set_postfix_str(p.name)
-                metrics = runner(p, folder, report)
+                try:
+                    metrics = runner(p, folder, report)
+                except ConfigError:
+                    raise
+                except Exception as exc:
+                    exc.add_note(f"(in campaign run {p.name})")
+                    raise
                 if metrics.get("interrupted"):  # a live run stopped by Ctrl-C: kept, not finished
                     raise KeyboardInterrupt
                 done[p.name] = _row(p, metrics)
@@ -202,6 +255,37 @@ def run_campaign(
             bar.close()
             write_summary(out, campaign, _in_order(campaign, done), interrupted, plot=report)
     return _in_order(campaign, done)
+
+
+def _run_parallel(
+    campaign: Campaign,
+    out: Path,
+    executor: Executor,
+    report: bool,
+    done: dict[str, dict[str, Any]],
+    bar: Any,
+    on_run: Callable[[PlannedRun, dict[str, Any]], None] | None,
+    log: Callable[[str], None],
+) -> None:
+    """The runs not in ``done`` through ``executor``, each written here as it finishes."""
+    todo = {p.name: p for p in campaign.runs if p.name not in done}
+    if not todo:
+        return
+    log(f"{len(todo)} runs on {executor.where}")
+    jobs = ((p.name, (resolve(p.config), report)) for p in todo.values())
+    with contextlib.closing(executor.imap_unordered(run_to_files, jobs)) as results:  # closing cancels the rest
+        try:
+            for name, (metrics, files) in results:
+                p = todo[str(name)]
+                place_run(out / p.name, files)
+                done[p.name] = _row(p, metrics)
+                write_summary(out, campaign, _in_order(campaign, done), plot=False)
+                if on_run:
+                    on_run(p, metrics)
+                bar.set_postfix_str(p.name)
+                bar.update(1)
+        except JobError as err:
+            err.reraise(f"campaign run {err.key}")
 
 
 def _clear_leftovers(out: Path, log: Callable[[str], None]) -> None:
