@@ -14,6 +14,8 @@ from typing import Any
 
 from wmr.controllers import Controller, make_controller
 from wmr.disturbances import DisturbanceProfile, load_profile
+from wmr.engine import ENGINES
+from wmr.engine import describe as describe_engine
 from wmr.errors import ConfigError, require_non_negative, require_number, require_positive
 from wmr.estimator import ESTIMATORS, make_estimator
 from wmr.model import plant_consts
@@ -60,6 +62,11 @@ class ExperimentConfig:
     #: the first commands ramp up from rest over this time, s (0: none), as the live controller's;
     #: None: 0.5 s, or none for a perfect camera (the paper's simulation starts at full command)
     ramp_s: float | None = None
+    #: the simulation's implementation: "auto" (the compiled fast path when it can run this
+    #: configuration, else the reference step functions), "fast" (insist) or "reference"
+    engine: str = "auto"
+    #: keep every N-th control step in the time series (1: all); metrics use the rows kept
+    log_every: int = 1
     #: Start pose relative to D at t = 0, in D's frame (D's heading is that of its velocity):
     #: (m ahead of D, m to D's left, rad added to D's heading). Default: 0.1 m behind and right.
     initial_offset: tuple[float, float, float] = (-0.1, -0.1, 0.0)
@@ -112,6 +119,10 @@ class ExperimentConfig:
             raise ConfigError(
                 f"pose_latency_s ({self.pose_latency_s:g} s) must be shorter than the run ({self.duration:g} s)"
             )
+        if self.engine not in ENGINES:
+            raise ConfigError(f"unknown engine {self.engine!r}; choose one of {', '.join(ENGINES)}")
+        if not isinstance(self.log_every, int) or isinstance(self.log_every, bool) or self.log_every < 1:
+            raise ConfigError(f"log_every must be a whole number >= 1, got {self.log_every!r}")
         if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
             raise ConfigError(f"seed must be a whole number >= 0, got {self.seed!r}")
         offset = self.initial_offset
@@ -190,6 +201,8 @@ class Resolved:
             "estimator": make_estimator(c.estimator_used, c.estimator_params, c.robot.r, c.robot.b).params(),
             "observer_wheels": c.observer_wheels_used,
             "ramp_s": c.ramp_used,
+            **describe_engine(c.engine, self.controller, self.trajectory),
+            "log_every": c.log_every,
             "initial_offset": list(c.initial_offset),
             "initial_pose": list(initial_pose(self.trajectory, c.initial_offset)),
             "robot": to_dict(c.robot),
@@ -221,7 +234,9 @@ def resolve(cfg: ExperimentConfig) -> Resolved:
         float(cfg.camera_hz or cfg.control_hz), cfg.pose_latency_s, cfg.pose_jitter_s,
         cfg.pose_noise_m, cfg.pose_noise_rad, cfg.pose_dropout,
     )  # fmt: skip
-    return Resolved(cfg, traj, profile, plant, ctrl, camera)
+    resolved = Resolved(cfg, traj, profile, plant, ctrl, camera)
+    describe_engine(cfg.engine, ctrl, traj)  # engine "fast" for what it cannot run: say so now
+    return resolved
 
 
 def initial_pose(traj: Trajectory, offset: tuple[float, float, float]) -> Pose:

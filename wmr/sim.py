@@ -10,14 +10,15 @@ from __future__ import annotations
 import heapq
 import math
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import numpy as np
 
 from wmr.config import ExperimentConfig, Resolved, initial_pose, resolve
+from wmr.engine import engine_used
 from wmr.estimator import make_estimator
+from wmr.fast import run_fast
 from wmr.model import (
     PlantState,
     advance,
@@ -30,47 +31,10 @@ from wmr.model import (
     tracking_error,
 )
 from wmr.sensing import camera_frames, encoder_speeds
+from wmr.series import COLUMNS, RunResult
 from wmr.types import Pose, WheelCommand
 
-__all__ = ["COLUMNS", "RunResult", "simulate"]
-
-#: Columns of :attr:`RunResult.columns`, in order: one row per control step, SI units.
-COLUMNS = (
-    "t",  # s, time of the control step (pose capture time)
-    "x", "y", "theta",  # pose as measured (what the controller saw), m, m, rad
-    "x_d", "y_d", "xd_dot", "yd_dot",  # reference D and its velocity
-    "e1", "e2", "e1_used",  # error the controller computed, and the e1 that entered h, m
-    "omega_r_cmd", "omega_l_cmd",  # wheel-speed set-points sent, rad/s
-    "omega_r", "omega_l",  # actual wheel speeds at the step, rad/s
-    "dhat1", "dhat2",  # disturbance estimate that entered the command, m/s
-    "d1", "d2",  # true slip disturbance d of eq (8) at the true error, m/s
-    "dl1", "dl2",  # true lumped disturbance the observer estimates: e_dot - T r_D_dot - h(e) v_cmd
-    "x_true", "y_true", "theta_true",  # true pose
-    "e_norm",  # true |e| = |r_D - r_M|, m
-    "u_r", "u_l",  # motor voltages being applied, V
-    "saturated",  # 1 if the command was clamped or a motor was at its voltage limit
-    "payload_kg",  # payload carried
-    "xd_ddot", "yd_ddot",  # reference acceleration (the yaw feed-forward inside the delta band uses it)
-    "pose_age",  # s, control time minus the capture time of the newest camera pose used (since t = 0 before one)
-    "omega_r_meas", "omega_l_meas",  # encoders' mean wheel speeds since the last step, rad/s (0 before any)
-    "slip_v", "slip_w", "slip_lat",  # estimated slip: speed (m/s), yaw (rad/s), lateral (m/s); 0 without estimator
-    "slip_v_true", "slip_w_true", "slip_lat_true",  # the true slip, same units
-    "pose_rejected", "estimator_reinits",  # camera poses the estimator's gate refused so far; re-initialisations
-)  # fmt: skip
-
-
-@dataclass
-class RunResult:
-    """Per-control-step columns (see :data:`COLUMNS`) and timing of one run."""
-
-    data: np.ndarray  #: shape (steps, len(COLUMNS))
-    wall_time_s: float
-    finite: bool
-    config: dict[str, Any]
-    period: float | None = None  #: one loop of the trajectory, s
-
-    def col(self, name: str) -> np.ndarray:
-        return self.data[:, COLUMNS.index(name)]
+__all__ = ["COLUMNS", "RunResult", "simulate", "simulate_many"]
 
 
 def simulate(cfg: ExperimentConfig | Resolved, progress: Callable[[float], None] | None = None) -> RunResult:
@@ -80,8 +44,13 @@ def simulate(cfg: ExperimentConfig | Resolved, progress: Callable[[float], None]
     arrives ``pose_latency_s`` (plus jitter) later unless lost; the encoders report mean wheel
     speeds at ``feedback_hz``; the controller runs at ``control_hz`` on what has arrived by
     then, through the estimator (``none``: the newest frame at its capture time).
+
+    Runs on the compiled fast path when it can (:mod:`wmr.fast`; ``engine`` in the config and
+    in ``config.json``), otherwise on the step functions below, which are the reference.
     """
     rs = cfg if isinstance(cfg, Resolved) else resolve(cfg)
+    if engine_used(rs.cfg.engine, rs.controller, rs.trajectory)[0] == "fast":
+        return run_fast(rs, progress)
     c = rs.cfg
     traj, profile, ctrl = rs.trajectory, rs.profile, rs.controller
     ctrl.reset()
@@ -171,42 +140,43 @@ def simulate(cfg: ExperimentConfig | Resolved, progress: Callable[[float], None]
         else:  # nothing seen yet: the robot waits at rest where it was put
             t_used, measured, ref_used = 0.0, start_pose, traj.sample(0.0)
         st = ctrl.status
-        # Ground truth at the true pose and time.
-        true_pose = Pose(state.x, state.y, state.theta)
-        ref = traj.sample(t)
-        te1, te2, tw1, tw2 = tracking_error(true_pose, ref)
-        slip = slip_at(profile, t, state.w_r, state.w_l, r)
-        d1, d2 = slip_disturbance(te1, te2, slip.gd_r, slip.gd_l, slip.eta_dot, b)
-        speed, yaw = body_velocity(state.w_r, state.w_l, r, b, slip.gd_r, slip.gd_l)
-        ed1 = tw1 + yaw * te2 - speed
-        ed2 = tw2 - yaw * te1 - slip.eta_dot
-        # What the observer estimates: everything in e_dot that h(e) v_cmd does not explain
-        # (slip, load through the inner loop's lag, saturation).
-        h11, h12, h21, h22 = h_matrix(te1, te2, r, b)
-        dl1 = ed1 - tw1 - (h11 * cmd.right + h12 * cmd.left)
-        dl2 = ed2 - tw2 - (h21 * cmd.right + h22 * cmd.left)
-        sat = st.saturated or abs(state.u_r) >= umax or abs(state.u_l) >= umax
-        es = est.status
-        measured_wheels = est.wheel_mean(t - 1.0 / c.control_hz, t) or (0.0, 0.0)
-        newest = est.newest[0] if not use_ekf and est.newest else est.last_capture
-        rows.append(
-            (
-                t_used, measured.x, measured.y, measured.theta,
-                ref_used.x, ref_used.y, ref_used.vx, ref_used.vy,
-                st.e1, st.e2, st.e1_used,
-                cmd.right, cmd.left, state.w_r, state.w_l,
-                st.dhat1, st.dhat2, d1, d2, dl1, dl2,
-                state.x, state.y, state.theta,
-                math.hypot(te1, te2), state.u_r, state.u_l, float(sat),
-                c.load_kg + profile.payload_add_at(t),
-                ref_used.ax, ref_used.ay,
-                t - (newest if math.isfinite(newest) else 0.0),
-                measured_wheels[0], measured_wheels[1],
-                es.slip_v, es.slip_w, es.slip_lat,
-                (slip.gd_r + slip.gd_l) / 2.0, (slip.gd_r - slip.gd_l) / (2.0 * b), slip.eta_dot,
-                float(es.rejected), float(es.reinits),
-            )
-        )  # fmt: skip
+        if k % c.log_every == 0:  # a row of the time series
+            # Ground truth at the true pose and time.
+            true_pose = Pose(state.x, state.y, state.theta)
+            ref = traj.sample(t)
+            te1, te2, tw1, tw2 = tracking_error(true_pose, ref)
+            slip = slip_at(profile, t, state.w_r, state.w_l, r)
+            d1, d2 = slip_disturbance(te1, te2, slip.gd_r, slip.gd_l, slip.eta_dot, b)
+            speed, yaw = body_velocity(state.w_r, state.w_l, r, b, slip.gd_r, slip.gd_l)
+            ed1 = tw1 + yaw * te2 - speed
+            ed2 = tw2 - yaw * te1 - slip.eta_dot
+            # What the observer estimates: everything in e_dot that h(e) v_cmd does not explain
+            # (slip, load through the inner loop's lag, saturation).
+            h11, h12, h21, h22 = h_matrix(te1, te2, r, b)
+            dl1 = ed1 - tw1 - (h11 * cmd.right + h12 * cmd.left)
+            dl2 = ed2 - tw2 - (h21 * cmd.right + h22 * cmd.left)
+            sat = st.saturated or abs(state.u_r) >= umax or abs(state.u_l) >= umax
+            es = est.status
+            measured_wheels = est.wheel_mean(t - 1.0 / c.control_hz, t) or (0.0, 0.0)
+            newest = est.newest[0] if not use_ekf and est.newest else est.last_capture
+            rows.append(
+                (
+                    t_used, measured.x, measured.y, measured.theta,
+                    ref_used.x, ref_used.y, ref_used.vx, ref_used.vy,
+                    st.e1, st.e2, st.e1_used,
+                    cmd.right, cmd.left, state.w_r, state.w_l,
+                    st.dhat1, st.dhat2, d1, d2, dl1, dl2,
+                    state.x, state.y, state.theta,
+                    math.hypot(te1, te2), state.u_r, state.u_l, float(sat),
+                    c.load_kg + profile.payload_add_at(t),
+                    ref_used.ax, ref_used.ay,
+                    t - (newest if math.isfinite(newest) else 0.0),
+                    measured_wheels[0], measured_wheels[1],
+                    es.slip_v, es.slip_w, es.slip_lat,
+                    (slip.gd_r + slip.gd_l) / 2.0, (slip.gd_r - slip.gd_l) / (2.0 * b), slip.eta_dot,
+                    float(es.rejected), float(es.reinits),
+                )
+            )  # fmt: skip
         cur = i0
         while ev < len(events) and events[ev][0] < i1:
             j = events[ev][0]
@@ -229,3 +199,20 @@ def simulate(cfg: ExperimentConfig | Resolved, progress: Callable[[float], None]
     if finite and data.size and not np.isfinite(data[:, : COLUMNS.index("saturated")]).all():
         finite = False
     return RunResult(data, wall, finite, rs.to_dict(), traj.period)
+
+
+def simulate_many(
+    cfgs: Iterable[ExperimentConfig | Resolved], on_result: Callable[[int, RunResult], None] | None = None
+) -> list[RunResult]:
+    """Many runs in this process, one after the other, each on the path its ``engine`` picks.
+
+    Nothing is written; ``on_result(i, result)`` is called as each finishes (for progress).
+    For many processes or machines, see :mod:`wmr.executor`.
+    """
+    out = []
+    for i, cfg in enumerate(cfgs):
+        res = simulate(cfg)
+        if on_result is not None:
+            on_result(i, res)
+        out.append(res)
+    return out
