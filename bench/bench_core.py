@@ -6,12 +6,17 @@ ratio of medians, because these machines are shared and absolute times wander:
 - DOB controller step (pure-Python scalar code, what the services run) against a plain NumPy
   implementation of the same step (``numpy_dob_step`` below, checked to give the same
   command), both fed the same recorded inputs;
-- a 120 s closed-loop run at 1 kHz physics: wall time and real-time factor (simulated seconds
+- a 120 s closed-loop run at 1 kHz physics on the reference path: wall time and real-time factor (simulated seconds
   per wall second, target >= 100), and the same run through the realistic camera (30 Hz,
   66 ms, 0.5 mm) with the EKF, as a ratio to it;
 - the EKF's calls (a wheel sample; a camera pose, which re-filters its history) against the
   DOB step, and the share of one core it takes at 100 Hz wheels and a 30 Hz camera (what the
-  live controller spends on it).
+  live controller spends on it);
+- the compiled fast path (``wmr.fast``) against the reference: a 120 s run at 1 kHz control
+  and 1 kHz physics (target >= 200x real time), and batches of 256 configurations of 120 s at
+  100 Hz (every law, trajectory and profile; a perfect camera, then a 30 Hz camera with the
+  EKF) run one after the other on one core, as throughput against the reference path's,
+  measured on a sample of the same configurations (target >= 30x).
 
 Writes ``bench/results/core.json`` (not committed) and prints a table.
 """
@@ -139,6 +144,72 @@ def time_estimator() -> tuple[list[float], list[float], int]:
     return wheel_us, camera_us, ekf.status.rejected
 
 
+def batch_configs(camera: bool) -> list[ExperimentConfig]:
+    """256 configurations of 120 s at 100 Hz control: every law, trajectory and disturbance profile,
+    with loads and seeds; ``camera``: through a 30 Hz camera with latency and noise (the EKF)."""
+    import itertools
+
+    from wmr.controllers import CONTROLLERS
+    from wmr.disturbances import BUILTIN_PROFILES
+
+    laws, profiles = sorted(CONTROLLERS)[:6], sorted(BUILTIN_PROFILES)
+    grid = itertools.product(laws, ("circle", "eight", "square"), profiles, (0.0, 5.0), range(2))
+    cfgs = []
+    for law, traj, profile, load, seed in itertools.islice(grid, 256):
+        extra: dict[str, float] = {}
+        if camera:
+            extra = {"camera_hz": 30.0, "pose_latency_s": (0.0, 0.033, 0.066, 0.1)[seed + 2 * (load > 0)]}
+            extra |= {"pose_noise_m": 0.0005, "pose_noise_rad": 0.0035}
+        cfgs.append(
+            ExperimentConfig(
+                controller=law, trajectory=traj, disturbance=profile, load_kg=load, seed=seed, duration=120.0, **extra
+            )
+        )
+    return cfgs
+
+
+def bench_fast_path() -> dict[str, object]:
+    """The compiled path against the reference, measured here: one long 1 kHz run, and batches."""
+    from dataclasses import replace
+
+    from wmr.fast import warm_up
+    from wmr.sim import simulate_many
+
+    warm_up()
+    one = ExperimentConfig(disturbance="realistic", load_kg=5.0, duration=120.0, control_hz=1000.0)
+    fast_w = [simulate(replace(one, engine="fast", seed=i)).wall_time_s for i in range(5)]
+    ref_w = [simulate(replace(one, engine="reference", seed=i)).wall_time_s for i in range(2)]
+    result: dict[str, object] = {
+        "one_run_1khz": {
+            "fast_wall_s_median": statistics.median(fast_w),
+            "reference_wall_s_median": statistics.median(ref_w),
+            "fast_real_time_factor": 120.0 / statistics.median(fast_w),
+            "reference_real_time_factor": 120.0 / statistics.median(ref_w),
+            "speedup": statistics.median(ref_w) / statistics.median(fast_w),
+        }
+    }
+    batches = {}
+    for name, camera in (("perfect camera, no estimator", False), ("30 Hz camera, latency, noise, EKF", True)):
+        cfgs = batch_configs(camera)
+        t0 = time.perf_counter()
+        simulate_many(replace(c, engine="fast") for c in cfgs)
+        fast_s = time.perf_counter() - t0
+        sample = cfgs[:: len(cfgs) // (8 if not camera else 4)]  # evenly over the laws and trajectories
+        t0 = time.perf_counter()
+        simulate_many(replace(c, engine="reference") for c in sample)
+        ref_s = time.perf_counter() - t0
+        batches[name] = {
+            "configs": len(cfgs),
+            "fast_total_s": fast_s,
+            "fast_runs_per_s": len(cfgs) / fast_s,
+            "reference_sampled": len(sample),
+            "reference_runs_per_s": len(sample) / ref_s,
+            "throughput_ratio": (len(cfgs) / fast_s) / (len(sample) / ref_s),
+        }
+    result["batches"] = batches
+    return result
+
+
 def pct(xs: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(xs), q))
 
@@ -179,13 +250,16 @@ def main() -> int:
 
     rtf, walls, cam_walls = [], [], []
     camera = {"camera_hz": 30.0, "pose_latency_s": 0.066, "pose_noise_m": 0.0005, "pose_noise_rad": 0.0035}
-    for _ in range(3):
-        run = simulate(ExperimentConfig(disturbance="realistic", load_kg=5.0, duration=120.0))
+    for _ in range(3):  # the reference path (the readable step functions)
+        run = simulate(ExperimentConfig(disturbance="realistic", load_kg=5.0, duration=120.0, engine="reference"))
         walls.append(run.wall_time_s)
         rtf.append(120.0 / run.wall_time_s)
-        cam = simulate(ExperimentConfig(disturbance="realistic", load_kg=5.0, duration=120.0, **camera))
+        cam = simulate(
+            ExperimentConfig(disturbance="realistic", load_kg=5.0, duration=120.0, engine="reference", **camera)
+        )
         cam_walls.append(cam.wall_time_s)
     wheel_us, camera_us, refused = time_estimator()
+    fast = bench_fast_path()
 
     result = {
         "controller_step_us": {"median": statistics.median(ours_us), "p99": pct(ours_us, 99), "samples": len(ours_us)},
@@ -208,6 +282,7 @@ def main() -> int:
         "ekf_camera_over_dob_step": statistics.median(camera_us) / statistics.median(ours_us),
         "ekf_poses_refused": refused,
         "ekf_core_share_live": (100 * statistics.median(wheel_us) + 30 * statistics.median(camera_us)) / 1e6,
+        "fast_path": fast,
     }
     out = Path(__file__).parent / "results" / "core.json"
     out.parent.mkdir(exist_ok=True)
@@ -236,6 +311,19 @@ def main() -> int:
     )
     share = 100 * result["ekf_core_share_live"]
     print(f"  EKF live load           : {share:.2f} % of one core (100 Hz wheels, 30 Hz camera)")
+    f1 = fast["one_run_1khz"]
+    print(
+        f"  fast path, 120 s at 1 kHz control and physics: {f1['fast_wall_s_median']:.3f} s wall, "
+        f"{f1['fast_real_time_factor']:.0f}x real time (target >= 200x); "
+        f"reference {f1['reference_wall_s_median']:.2f} s ({f1['reference_real_time_factor']:.0f}x): "
+        f"{f1['speedup']:.0f}x faster"
+    )
+    for name, b in fast["batches"].items():
+        print(
+            f"  batch of {b['configs']} x 120 s at 100 Hz ({name}): {b['fast_runs_per_s']:.1f} runs/s on one core, "
+            f"reference {b['reference_runs_per_s']:.2f} runs/s ({b['reference_sampled']} of them one by one): "
+            f"{b['throughput_ratio']:.0f}x (target >= 30x)"
+        )
     print(f"wrote {out}")
     return 0
 

@@ -125,6 +125,22 @@ def add_experiment_args(p: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="TOML of experiment settings (e.g. written by `wmr tune`); flags given on the command line win",
     )
+    sim = p.add_argument_group("simulation")
+    sim.add_argument(
+        "--engine",
+        default="auto",
+        choices=("auto", "fast", "reference"),
+        help="fast: the compiled loop (built-in laws and trajectories); reference: the readable step "
+        "functions, same numbers, 20-60x slower; auto (default): fast when it can run the run "
+        "(config.json says which ran and why)",
+    )
+    sim.add_argument(
+        "--log-every",
+        type=int,
+        default=1,
+        metavar="N",
+        help="keep every N-th control step in the time series (default 1: all); metrics use the rows kept",
+    )
 
 
 #: ExperimentConfig field -> argparse dest, for the flags that set one field each
@@ -133,7 +149,7 @@ FLAG_FIELDS = {
     "load_kg": "load_kg", "duration": "duration", "control_hz": "control_hz", "physics_hz": "physics_hz",
     "seed": "seed", "settle_s": "settle", "pose_noise_m": "pose_noise_m", "pose_noise_rad": "pose_noise_rad",
     "pose_latency_s": "pose_latency", "camera_hz": "camera_hz", "pose_jitter_s": "pose_jitter",
-    "pose_dropout": "pose_dropout", "estimator": "estimator",
+    "pose_dropout": "pose_dropout", "estimator": "estimator", "engine": "engine", "log_every": "log_every",
 }  # fmt: skip
 
 

@@ -28,6 +28,7 @@ import numpy as np
 
 from wmr.controllers.dob import DELTA_MODES, OBSERVERS, DobLaw, SwitchingLaw
 from wmr.controllers.kinematic import KanayamaLaw
+from wmr.disturbances import DisturbanceProfile
 from wmr.model import initial_state, plant_consts
 from wmr.sensing import TICKS_PER_REV, camera_frames
 from wmr.series import COLUMNS, RunResult
@@ -58,14 +59,13 @@ def _kernel() -> Any:
 
 
 _KERNEL: Any = None
-_COMPILED = False
+_COMPILED = False  #: the kernel is ready in this process, or being made ready
+_NOTE: list[threading.Timer] = []  #: the pending "compiling" message
 
 
-def _compiling_note() -> Callable[[], None]:
-    """Say on stderr that the kernel is being compiled if loading it takes long; returns a cancel."""
+def _compiling_note() -> None:
+    """Say on stderr that the kernel is being compiled if loading it takes long (once a process)."""
     global _COMPILED
-    if _COMPILED:
-        return lambda: None
     _COMPILED = True
     timer = threading.Timer(
         3.0,
@@ -77,7 +77,7 @@ def _compiling_note() -> Callable[[], None]:
     )
     timer.daemon = True
     timer.start()
-    return timer.cancel
+    _NOTE.append(timer)
 
 
 def _law_vector(rs: Resolved) -> tuple[int, np.ndarray]:
@@ -96,14 +96,43 @@ def _law_vector(rs: Resolved) -> tuple[int, np.ndarray]:
     return fk.LAW_PURE_PURSUIT, np.array(values, dtype=float)
 
 
-def _reference(traj: Trajectory, n: int, dt: float) -> np.ndarray:
-    """(n, 7) samples of D at t = j dt (x, y, vx, vy, ax, ay as ``traj.sample`` computes them, and
-    the speed as the laws compute it: Python's math.hypot, which rounds unlike the C library's)."""
-    table = _samples(traj, n, dt)
-    out = np.empty((n, 7))
-    out[:, :6] = table
-    out[:, 6] = np.fromiter(map(math.hypot, table[:, 2].tolist(), table[:, 3].tolist()), dtype=float, count=n)
+def _reference(traj: Trajectory, n: int, dt: float, needed: np.ndarray) -> np.ndarray:
+    """(n, 7) samples of D at t = j dt: x, y, vx, vy, ax, ay as ``traj.sample`` computes them, and
+    at the steps ``needed`` the speed as the laws compute it (Python's math.hypot, which rounds
+    unlike the C library's). Runs of one batch share the table (see :data:`_SHARED`)."""
+    key = ("reference", type(traj).__name__, repr(sorted(traj.params().items())), n, dt)
+    out = _SHARED.get(key)
+    if out is None:
+        out = np.full((n, 7), math.nan)
+        out[:, :6] = _samples(traj, n, dt)
+        _share(key, out)
+    todo = needed[np.isnan(out[needed, 6])]
+    if todo.size:
+        vx, vy = out[todo, 2].tolist(), out[todo, 3].tolist()
+        out[todo, 6] = np.fromiter(map(math.hypot, vx, vy), dtype=float, count=todo.size)
     return out
+
+
+def _grid(profile: DisturbanceProfile, dt: float, n: int) -> np.ndarray:
+    """The profile on the physics grid (``profile.grid_array``), shared by the runs of a batch."""
+    key = ("grid", profile, n, dt)
+    out = _SHARED.get(key)
+    if out is None:
+        out = profile.grid_array(0.0, dt, n)
+        _share(key, out)
+    return out
+
+
+#: Tables that runs in one process share: a batch of configurations mostly differs in the law,
+#: the camera and the seed, not in the trajectory or the disturbance. Read-only once made.
+_SHARED: dict[tuple[Any, ...], np.ndarray] = {}
+_SHARED_MAX = 4
+
+
+def _share(key: tuple[Any, ...], table: np.ndarray) -> None:
+    while len(_SHARED) >= _SHARED_MAX:
+        del _SHARED[next(iter(_SHARED))]  # the oldest
+    _SHARED[key] = table
 
 
 def _samples(traj: Trajectory, n: int, dt: float) -> np.ndarray:
@@ -159,6 +188,9 @@ def run_fast(rs: Resolved, progress: Callable[[float], None] | None = None) -> R
     fk = _kernel()
     from wmr.config import initial_pose
 
+    if not _COMPILED:  # load (or compile) the machine code first: wall_time_s is the run's alone
+        _compiling_note()
+        warm_up()
     t_wall = time.perf_counter()
     c = rs.cfg
     profile = rs.profile
@@ -176,9 +208,13 @@ def run_fast(rs: Resolved, progress: Callable[[float], None] | None = None) -> R
         adds[t_ctrl >= ch.t] = ch.add_kg
     levels, which = np.unique(adds, return_inverse=True)
     consts = np.array([list(plant_consts(rs.plant, float(a))) for a in levels], dtype=float)
-    grid = profile.grid_array(0.0, dt, total_steps + 1)
-    ref = _reference(rs.trajectory, total_steps + 1, dt)
+    grid = _grid(profile, dt, total_steps + 1)
     frames = camera_frames(rs.camera, c.duration, c.physics_hz, np.random.default_rng(c.seed))
+    looked_at = np.zeros(total_steps + 1, dtype=bool)  # the steps where the laws look at D
+    looked_at[0] = True
+    looked_at[i0] = True
+    looked_at[frames.capture_step] = True
+    ref = _reference(rs.trajectory, total_steps + 1, dt, np.flatnonzero(looked_at))
     if len(frames) > 1 and not (np.diff(frames.capture_step) >= 0).all():
         raise AssertionError("camera frames out of capture order")
     n_fb = math.floor(c.duration * c.feedback_hz + 1e-9)
@@ -189,7 +225,6 @@ def run_fast(rs: Resolved, progress: Callable[[float], None] | None = None) -> R
     e = estimator_arrays(rs, n_fb, len(frames))
     rows = np.empty(((n_ctrl + c.log_every - 1) // c.log_every, len(COLUMNS)), dtype=float)
     assert len(COLUMNS) == fk.N_COLUMNS
-    done = _compiling_note()
     n_rows, finite = fk.run(
         state, consts, which.astype(np.int64), adds, grid, ref,
         i0, i1, frames.capture_step.astype(np.int64), frames.arrival_s.astype(float),
@@ -197,7 +232,6 @@ def run_fast(rs: Resolved, progress: Callable[[float], None] | None = None) -> R
         kind, law_p, float(c.ramp_used), bool(c.observer_wheels_used), float(c.control_hz), float(c.load_kg),
         2.0 * math.pi / TICKS_PER_REV, int(c.log_every), rows, c.estimator_used == "ekf", e,
     )  # fmt: skip
-    done()
     data = rows[:n_rows]
     if finite and data.size and not np.isfinite(data[:, : COLUMNS.index("saturated")]).all():
         finite = False
@@ -210,8 +244,12 @@ def warm_up() -> float:
     """Compile the kernel (or load it from numba's cache) now rather than in the first run; seconds taken."""
     from wmr.config import ExperimentConfig, resolve
 
+    global _COMPILED
+    _COMPILED = True
     t0 = time.perf_counter()
     run_fast(resolve(ExperimentConfig(duration=0.1, pose_latency_s=0.02)))  # the EKF and every law's code
+    while _NOTE:
+        _NOTE.pop().cancel()
     return time.perf_counter() - t0
 
 

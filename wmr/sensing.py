@@ -70,7 +70,7 @@ def camera_frames(cam: CameraModel, duration_s: float, physics_hz: float, rng: n
     jitter and dropout sees exactly the noise of a run made before they existed.
     """
     n = math.floor(duration_s * cam.hz + 1e-9)
-    steps = np.array([round(k * physics_hz / cam.hz) for k in range(n)], dtype=np.int64)
+    steps = np.rint(np.arange(n, dtype=float) * physics_hz / cam.hz).astype(np.int64)  # round(k * physics_hz / hz)
     noise = rng.standard_normal((n, 3)) * np.array([cam.noise_m, cam.noise_m, cam.noise_rad])
     delay = np.full(n, cam.latency_s)
     if cam.jitter_s:
