@@ -47,6 +47,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/bench_serial_loop.py
 	$(BIN)/python bench/bench_vision.py
 	$(BIN)/python bench/bench_dashboard.py
+	$(BIN)/python bench/bench_campaign.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
