@@ -243,6 +243,8 @@ def cmd_campaign_run(a: argparse.Namespace) -> int:
         print(f"wmr: --jobs {a.jobs}: running here, not on the file's cluster {campaign.cluster}", file=sys.stderr)
     _sigterm_as_interrupt()  # `kill` or `docker stop` ends a campaign the way Ctrl-C does
     kw: dict[str, Any] = {"force": a.force, "progress": not a.quiet, "report": not a.no_report, "mode": mode}
+    if not a.live:
+        kw["timeseries"] = not a.no_timeseries
     parallel = bool(cluster) or jobs > 1
     try:
         if a.live:
@@ -543,6 +545,11 @@ def build_parser() -> argparse.ArgumentParser:
     cr.add_argument("--out", required=True, help="campaign output folder (run again to resume it)")
     cr.add_argument("--force", action="store_true", help="redo every run, even those already finished in --out")
     cr.add_argument("--no-report", action="store_true", help="skip report.png for each run and comparison.png")
+    cr.add_argument(
+        "--no-timeseries",
+        action="store_true",
+        help="skip timeseries.csv for each offline run (5.7 MB per 120 s run): metrics and summaries only",
+    )
     cr.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     cr.add_argument(
         "--jobs",

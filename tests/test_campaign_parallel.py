@@ -141,6 +141,27 @@ def test_two_jobs_write_the_same_runs_and_summary_as_one(serial_small: Path, wmr
         assert (out / name).exists()
 
 
+@pytest.mark.slow
+def test_no_timeseries_keeps_the_metrics_and_a_later_campaign_that_wants_them_redoes_the_runs(
+    serial_small: Path, wmr: WmrRunner, tmp_path: Path
+) -> None:
+    (tmp_path / "c.toml").write_text(SMALL)
+    proc = wmr("campaign", "run", "c.toml", "--out", "out", "--jobs", "2", "--no-timeseries", "-q", timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    out = tmp_path / "out"
+    runs = run_folders(out)
+    assert all(set(files) == RUN_FILES - {"timeseries.csv"} for files in runs.values())
+    # the same metrics as the runs that wrote everything, and the same summary
+    for name, files in runs.items():
+        assert files["metrics.json"] == run_folders(serial_small)[name]["metrics.json"]
+    assert wall_free((out / "summary.json").read_text()) == wall_free((serial_small / "summary.json").read_text())
+    # Resumed without the flag, every run lacks its time series: each is run again.
+    again = wmr("campaign", "run", "c.toml", "--out", "out", "--jobs", "1", "-q", timeout=300)
+    assert again.returncode == 0, again.stderr
+    assert "8 earlier runs were planned differently (or lack report.png or timeseries.csv)" in again.stderr
+    assert run_folders(out) == run_folders(serial_small)
+
+
 def test_jobs_must_be_at_least_one(tmp_path: Path, wmr: WmrRunner) -> None:
     (tmp_path / "c.toml").write_text(SMALL)
     assert_config_error(wmr("campaign", "run", "c.toml", "--out", "out", "--jobs", "0"), "--jobs", "at least 1")

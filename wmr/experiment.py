@@ -96,12 +96,20 @@ def _remove_empty(folders: list[Path]) -> None:
 
 
 def write_run_files(
-    folder: Path, config: dict[str, Any], run: RunResult, metrics: dict[str, Any], settle_s: float, title: str | None
+    folder: Path,
+    config: dict[str, Any],
+    run: RunResult,
+    metrics: dict[str, Any],
+    settle_s: float,
+    title: str | None,
+    timeseries: bool = True,
 ) -> None:
-    """config.json, metrics.json, timeseries.csv and (if ``title`` is not None) report.png."""
+    """config.json, metrics.json, timeseries.csv (unless not ``timeseries``) and (if ``title`` is
+    not None) report.png."""
     write_json(folder / "config.json", config)
     write_json(folder / "metrics.json", metrics)
-    write_timeseries(folder / "timeseries.csv", run)
+    if timeseries:
+        write_timeseries(folder / "timeseries.csv", run)
     if title is not None:
         from wmr.report import write_report
 
@@ -122,8 +130,12 @@ def run_experiment(
     report: bool = True,
     progress: Callable[[float], None] | None = None,
     title: str | None = None,
+    timeseries: bool = True,
 ) -> dict[str, Any]:
     """Simulate ``cfg`` and write its results to ``out``. Returns the metrics.
+
+    ``timeseries=False`` leaves out timeseries.csv (5.7 MB for 120 s at 100 Hz; a sweep of
+    a thousand runs wants its metrics, not gigabytes of rows).
 
     Raises ConfigError (before anything is written) for an invalid configuration or an
     occupied ``out``.
@@ -133,6 +145,7 @@ def run_experiment(
         run = simulate(rs, progress)
         metrics = compute_metrics(run, rs.cfg.settle_s, rs.cfg.robot.wheel_speed_limit)
         write_run_files(
-            tmp, rs.to_dict(), run, metrics, rs.cfg.settle_s, (title or default_title(rs.cfg)) if report else None
-        )
+            tmp, rs.to_dict(), run, metrics, rs.cfg.settle_s, (title or default_title(rs.cfg)) if report else None,
+            timeseries,
+        )  # fmt: skip
     return metrics

@@ -10,8 +10,10 @@ import errno
 import fcntl
 import itertools
 import json
+import math
 import shutil
 import sys
+import time
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path, PurePosixPath
 from typing import Any
@@ -30,28 +32,29 @@ Runner = Callable[[PlannedRun, Path, bool], dict[str, Any]]
 LIVE_FIXED = ("control_hz", "physics_hz", "pose_noise_m", "pose_noise_rad", "pose_latency_s")
 
 
-def offline_runner(p: PlannedRun, folder: Path, report: bool) -> dict[str, Any]:
+def offline_runner(p: PlannedRun, folder: Path, report: bool, timeseries: bool = True) -> dict[str, Any]:
     """The default runner: simulate faster than real time (:func:`wmr.experiment.run_experiment`)."""
-    return run_experiment(p.config, folder, force=True, report=report)
+    return run_experiment(p.config, folder, force=True, report=report, timeseries=timeseries)
 
 
 #: What a worker sends back for one run: its metrics and its folder's files, {relative path: bytes}.
 RunFiles = tuple[dict[str, Any], dict[str, bytes]]
 
 
-def run_to_files(job: tuple[Resolved, bool]) -> RunFiles:
+def run_to_files(job: tuple[Resolved, bool, bool]) -> RunFiles:
     """One offline run in a worker process, here or on a cluster: ``(metrics, files)``.
 
-    ``job`` is the resolved configuration and whether to draw report.png. The run goes into a
+    ``job`` is the resolved configuration, whether to draw report.png and whether to write
+    timeseries.csv. The run goes into a
     temporary folder (on a cluster the worker's disk is not the campaign's), whose files are read
     back and the folder deleted; :func:`place_run` writes them where the campaign is.
     """
     import tempfile
 
-    rs, report = job
+    rs, report, timeseries = job
     with tempfile.TemporaryDirectory(prefix="wmr-run-") as tmp:
         folder = Path(tmp) / "run"
-        metrics = run_experiment(rs, folder, force=True, report=report)
+        metrics = run_experiment(rs, folder, force=True, report=report, timeseries=timeseries)
         files = {f.relative_to(folder).as_posix(): f.read_bytes() for f in sorted(folder.rglob("*")) if f.is_file()}
     return metrics, files
 
@@ -161,6 +164,7 @@ def run_campaign(
     mode: str = "offline",
     log: Callable[[str], None] | None = None,
     executor: Executor | None = None,
+    timeseries: bool = True,
 ) -> list[dict[str, Any]]:
     """Run every planned run into ``out/<name>/``; write ``summary.json``, ``summary.md``, ``comparison.png``.
 
@@ -176,6 +180,10 @@ def run_campaign(
     back (:func:`run_to_files`) and this process writes them into ``out/<name>/`` and the
     summaries (rows in the plan's order, whatever order the runs finish in). ``on_run`` is called
     as each run finishes. On Ctrl-C the runs not finished are cancelled and leave nothing.
+
+    ``timeseries=False``: offline runs leave out timeseries.csv (a finished run without one is
+    redone when a later campaign wants it). The summaries are rewritten at most once a second
+    while runs finish, and at the end whatever happens.
     """
     log = log or (lambda text: print(text, file=sys.stderr))
     parallel = executor is not None and not isinstance(executor, SerialExecutor)
@@ -212,21 +220,29 @@ def run_campaign(
                 folder = out / p.name
                 # An offline run without its report.png (an earlier --no-report) is cheap to redo.
                 metrics = finished_metrics(p, folder)
-                if metrics is not None and (not report or mode == "live" or (folder / "report.png").exists()):
+                complete = mode == "live" or (
+                    (not report or (folder / "report.png").exists())
+                    and (not timeseries or (folder / "timeseries.csv").exists())
+                )
+                if metrics is not None and complete:
                     done[p.name] = _row(p, metrics)
                 elif (folder / "config.json").exists():
                     changed += 1
         if done:
             log(f"resuming: {len(done)} of {len(campaign.runs)} runs already finished in {out}/ (--force redoes them)")
         if changed:
-            log(f"{changed} earlier runs were planned differently (or lack report.png); running them again")
+            log(
+                f"{changed} earlier runs were planned differently (or lack report.png or timeseries.csv); "
+                "running them again"
+            )
         bar = _progress_bar(len(campaign.runs), progress)
         bar.update(len(done))
         interrupted = False
+        summaries = _Summaries(out, campaign, done)
         try:
             if parallel:
                 assert executor is not None
-                _run_parallel(campaign, out, executor, report, done, bar, on_run, log)
+                _run_parallel(campaign, out, executor, report, timeseries, done, bar, on_run, log, summaries)
             for p in campaign.runs:
                 if p.name in done:
                     continue
@@ -235,7 +251,10 @@ def run_campaign(
                     log(f"{p.name}: the earlier recording is kept as {_set_aside(folder).name}/")
                 bar.set_postfix_str(p.name)
                 try:
-                    metrics = runner(p, folder, report)
+                    if runner is offline_runner:
+                        metrics = offline_runner(p, folder, report, timeseries)
+                    else:
+                        metrics = runner(p, folder, report)
                 except ConfigError:
                     raise
                 except Exception as exc:
@@ -244,7 +263,7 @@ def run_campaign(
                 if metrics.get("interrupted"):  # a live run stopped by Ctrl-C: kept, not finished
                     raise KeyboardInterrupt
                 done[p.name] = _row(p, metrics)
-                write_summary(out, campaign, _in_order(campaign, done), plot=False)
+                summaries.now_and_then()
                 if on_run:
                     on_run(p, metrics)
                 bar.update(1)
@@ -257,29 +276,48 @@ def run_campaign(
     return _in_order(campaign, done)
 
 
+class _Summaries:
+    """The summaries of the runs finished so far, rewritten at most once a second while runs finish
+    (a summary of a thousand rows costs tens of milliseconds; rewriting it after every run of a
+    large sweep would cost more than the runs)."""
+
+    EVERY_S = 1.0
+
+    def __init__(self, out: Path, campaign: Campaign, done: dict[str, dict[str, Any]]) -> None:
+        self.out, self.campaign, self.done = out, campaign, done
+        self.last = -math.inf
+
+    def now_and_then(self) -> None:
+        if time.monotonic() - self.last >= self.EVERY_S:
+            write_summary(self.out, self.campaign, _in_order(self.campaign, self.done), plot=False)
+            self.last = time.monotonic()
+
+
 def _run_parallel(
     campaign: Campaign,
     out: Path,
     executor: Executor,
     report: bool,
+    timeseries: bool,
     done: dict[str, dict[str, Any]],
     bar: Any,
     on_run: Callable[[PlannedRun, dict[str, Any]], None] | None,
     log: Callable[[str], None],
+    summaries: _Summaries,
 ) -> None:
     """The runs not in ``done`` through ``executor``, each written here as it finishes."""
     todo = {p.name: p for p in campaign.runs if p.name not in done}
     if not todo:
         return
     log(f"{len(todo)} runs on {executor.where}")
-    jobs = ((p.name, (resolve(p.config), report)) for p in todo.values())
+    jobs = ((p.name, (resolve(p.config), report, timeseries)) for p in todo.values())
     with contextlib.closing(executor.imap_unordered(run_to_files, jobs)) as results:  # closing cancels the rest
         try:
             for name, (metrics, files) in results:
                 p = todo[str(name)]
                 place_run(out / p.name, files)
                 done[p.name] = _row(p, metrics)
-                write_summary(out, campaign, _in_order(campaign, done), plot=False)
+                summaries.now_and_then()
                 if on_run:
                     on_run(p, metrics)
                 bar.set_postfix_str(p.name)
