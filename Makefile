@@ -48,6 +48,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/bench_vision.py
 	$(BIN)/python bench/bench_dashboard.py
 	$(BIN)/python bench/bench_campaign.py
+	$(BIN)/python bench/bench_sweep.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
