@@ -382,11 +382,18 @@ def write_robustness(rmap: RobustnessMap, path: pathlib.Path, title: str) -> Non
     cmap = colormaps["viridis"].with_extremes(bad="white")
     ncols, nrows = len(rmap.controllers), len(rmap.groups) * len(ROBUSTNESS_METRICS)
     size = (max(6.0, 2.5 * ncols + 1.8), max(4.5, 1.9 * nrows + 1.2))
-    fig = Figure(figsize=size, dpi=_MAP_DPI, layout="constrained")
+    # A fixed layout in inches: constrained layout measured every one of the hundreds of axes'
+    # labels, twice, and took 60 % of the figure's 20 s for the paper campaign.
+    fig = Figure(figsize=size, dpi=_MAP_DPI)
     FigureCanvasAgg(fig)
     about = textwrap.fill(f"{', '.join(rmap.fixed)}; each cell: mean over its runs", width=round(9 * size[0]))
-    fig.suptitle(f"{title}: robustness to camera latency and noise\n{about}", fontsize="large")
-    axs = fig.subplots(nrows, ncols, squeeze=False)
+    fig.suptitle(f"{title}: robustness to camera latency and noise\n{about}", fontsize="large", y=1.0 - 0.1 / size[1])
+    w, h = size
+    axs = fig.subplots(
+        nrows, ncols, squeeze=False,
+        gridspec_kw={"left": 1.6 / w, "right": 1.0 - 1.35 / w, "bottom": 0.6 / h, "top": 1.0 - 0.95 / h,
+                     "wspace": 0.12, "hspace": 0.45},
+    )  # fmt: skip
     fontsize = 9 if max(nlat, nnoise) <= 4 else 8 if max(nlat, nnoise) <= 6 else 7
     for row, (g, (key, _, label)) in enumerate(itertools.product(rmap.groups, ROBUSTNESS_METRICS)):
         norm = norms[key]
@@ -411,7 +418,9 @@ def write_robustness(rmap: RobustnessMap, path: pathlib.Path, title: str) -> Non
             if col == 0:
                 ax.set_ylabel(f"{g}\ncamera noise (std)")
         unit_below = label.replace(" (", "\n(")
-        bar = fig.colorbar(ScalarMappable(norm, cmap), ax=list(axs[row]), label=unit_below, pad=0.01, fraction=0.04)
+        last = axs[row, -1].get_position()
+        cax = fig.add_axes((last.x1 + 0.12 / w, last.y0, 0.12 / w, last.y1 - last.y0))
+        bar = fig.colorbar(ScalarMappable(norm, cmap), cax=cax, label=unit_below)
         bar.ax.yaxis.set_major_formatter(_PLAIN)
         lo, hi = bar.ax.get_ylim()
         bar.ax.yaxis.set_minor_formatter(_minor_labels("123456789" if hi < 10 * lo else "25"))
