@@ -290,6 +290,9 @@ def test_interrupted_campaign_keeps_finished_runs(tmp_path: Path) -> None:
 # --- resuming -----------------------------------------------------------------------------
 
 THREE = '[defaults]\nduration = {duration}\nsettle_s = 1.0\n[matrix]\ncontroller = ["dob", "nodob", "kanayama"]\n'
+#: THREE with runs of about a second of wall time each, to stop a campaign in the middle of one:
+#: 150 s on the reference path (the compiled one takes a twentieth of that, too short a window).
+SLOW_THREE = THREE.format(duration=150.0).replace("[defaults]\n", '[defaults]\nengine = "reference"\n')
 
 
 def run_files(out: Path) -> dict[Path, bytes]:
@@ -344,7 +347,7 @@ def test_a_run_planned_differently_is_run_again(tmp_path: Path) -> None:
 def test_interrupted_process_then_rerun_completes_without_repeating_or_corrupting(
     tmp_path: Path, wmr: WmrRunner, how: signal.Signals
 ) -> None:
-    (tmp_path / "c.toml").write_text(THREE.format(duration=150.0))  # about a second of wall time each
+    (tmp_path / "c.toml").write_text(SLOW_THREE)
     # One run at a time: its half-written folder is in out/ (tests/test_campaign_parallel.py: --jobs 2).
     proc = popen_wmr("campaign", "run", "c.toml", "--out", "out", "--no-report", "-q", "--jobs", "1", cwd=tmp_path)
     out = tmp_path / "out"
@@ -381,7 +384,7 @@ def test_interrupted_process_then_rerun_completes_without_repeating_or_corruptin
 
 
 def test_two_processes_never_write_one_campaign_folder(tmp_path: Path, wmr: WmrRunner) -> None:
-    (tmp_path / "c.toml").write_text(THREE.format(duration=150.0))
+    (tmp_path / "c.toml").write_text(SLOW_THREE)
     proc = popen_wmr("campaign", "run", "c.toml", "--out", "out", "--no-report", "-q", "--jobs", "1", cwd=tmp_path)
     try:
         wait_until(lambda: bool(leftovers(tmp_path / "out")), 60, "first run started")
