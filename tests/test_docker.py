@@ -1117,9 +1117,14 @@ def test_the_runtime_wheels_need_no_system_library_beyond_the_base_image() -> No
             objects += [Path(str(dist.locate_file(f))) for f in dist.files or [] if ".so" in Path(str(f)).name]
     assert len(objects) > 20, objects
     bundled = {p.name for p in objects}
+    # numba's OpenMP and TBB threading layers (numba/np/ufunc/omppool, tbbpool) are loaded only
+    # by parallel=True code, and numba falls back to its own workqueue layer without them; the
+    # simulation's kernel is serial (wmr/fast_kernel.py), so the image needs neither library.
+    optional = {"omppool", "tbbpool"}
     missing = {
         lib: str(p.relative_to(p.parents[1]))
         for p in objects
+        if p.name.split(".")[0] not in optional
         for lib in elf_needed(p)
         if lib not in BASE_LIBRARIES and lib not in bundled
     }

@@ -134,38 +134,18 @@ def predict(prm, x, p, dt, w_r, w_l, with_p):  # type: ignore[no-untyped-def]
     f[0, 5], f[1, 5] = -s * dt, c * dt
     var_v = 0.5 * (r * prm[P_WHEEL_SIG]) ** 2
     var_w = var_v / (b * b)
-    g_v = (c * dt, s * dt, 0.0)
-    g_w = (0.5 * dt * dxdth, 0.5 * dt * dydth, dt)
+    g_v = np.array([c * dt, s * dt, 0.0])
+    g_w = np.array([0.5 * dt * dxdth, 0.5 * dt * dydth, dt])
     q = np.zeros((6, 6))
-    for i in range(3):
-        for j in range(3):
-            q[i, j] = var_v * (g_v[i] * g_v[j]) + var_w * (g_w[i] * g_w[j])
+    q[:3, :3] = var_v * np.outer(g_v, g_v) + var_w * np.outer(g_w, g_w)
     q[0, 0] += prm[P_POSE_WALK] ** 2 * dt
     q[1, 1] += prm[P_POSE_WALK] ** 2 * dt
     q[3, 3] = prm[P_V_WALK] ** 2 * dt
     q[4, 4] = prm[P_W_WALK] ** 2 * dt
     q[5, 5] = prm[P_LAT_WALK] ** 2 * dt
-    return xn, sandwich(f, p) + q
-
-
-@njit(cache=True)
-def matmul(a, b):  # type: ignore[no-untyped-def]
-    """a @ b, summed in index order as numpy's matmul does for these small shapes."""
-    n, m, k = a.shape[0], b.shape[1], a.shape[1]
-    out = np.empty((n, m))
-    for i in range(n):
-        for j in range(m):
-            acc = 0.0
-            for q in range(k):
-                acc += a[i, q] * b[q, j]
-            out[i, j] = acc
-    return out
-
-
-@njit(cache=True)
-def sandwich(a, p):  # type: ignore[no-untyped-def]
-    """a @ p @ a.T."""
-    return matmul(matmul(a, p), a.T)
+    # numpy's products and inverse go to BLAS and LAPACK; so do numba's, and the same calls give
+    # the same bits. Plain loops round differently, and a closed loop can grow 1e-16 into 1e-3.
+    return xn, (f @ p) @ np.ascontiguousarray(f.T) + q
 
 
 @njit(cache=True)
@@ -174,20 +154,13 @@ def update(x, p, z, rm):  # type: ignore[no-untyped-def]
     nu = z - x[:3]
     nu[2] = wrap(nu[2])
     s = p[:3, :3] + rm
-    s_inv = np.linalg.inv(s)
-    nis = 0.0
-    for j in range(3):
-        acc = 0.0
-        for i in range(3):
-            acc += nu[i] * s_inv[i, j]
-        nis += acc * nu[j]
-    k = matmul(p[:, :3], s_inv)
-    xn = x.copy()
-    for i in range(6):
-        xn[i] += (k[i, 0] * nu[0] + k[i, 1] * nu[1]) + k[i, 2] * nu[2]
+    s_inv = np.linalg.solve(s, np.eye(3))  # numpy's inv is this solve (LAPACK gesv)
+    nis = (nu @ s_inv) @ nu
+    k = np.ascontiguousarray(p[:, :3]) @ s_inv
+    xn = x + k @ nu
     ikh = np.eye(6)
     ikh[:, :3] -= k
-    pn = sandwich(ikh, p) + sandwich(k, rm)
+    pn = (ikh @ p) @ np.ascontiguousarray(ikh.T) + (k @ rm) @ np.ascontiguousarray(k.T)
     return xn, pn, nis
 
 
