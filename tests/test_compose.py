@@ -561,11 +561,27 @@ def test_the_simavr_variant_tracks_through_the_real_firmware(
         assert "the firmware (Uno build) in simavr" in sim_log and "relayed to socket://" in sim_log, sim_log[-2000:]
         bridge_log = s.logs("motor-bridge")
         assert "firmware 'wmr-dob'" in bridge_log, bridge_log[-2000:]  # the real binary answered HELLO
-        real = live_run(s.connect, tmp_path / "live")
+        # The comparison holds only if the firmware ran in real time. On its estimator the
+        # controller steps once per wheel state, the MCU's 100 Hz: a run with far fewer steps
+        # than that is one where simavr fell behind the wall clock (the 2-core machine loaded by
+        # something else; in one CI run 2,426 steps of 3,000 at load 13.8, 23 mm). Such a run
+        # says nothing about the firmware: it is measured again, up to three times in all, and
+        # every attempt is reported. The bound is the same for each.
+        attempts = []
+        for attempt in range(3):
+            real = live_run(s.connect, tmp_path / f"live{attempt}")
+            kept_up = real["steps"] / (100.0 * real["sim_time_s"])
+            attempts.append(
+                f"attempt {attempt + 1}: {1000 * real['steady_rms_error_m']:.2f} mm, the MCU's feedback at "
+                f"{100 * kept_up:.0f} % of its 100 Hz, load average {os.getloadavg()[0]:.1f}"
+            )
+            if kept_up >= 0.95:
+                break
         FIGURES["simavr"] = pick(real)
+        FIGURES["simavr_attempts"] = attempts
         seen = (
             f"real firmware in containers {1000 * real['steady_rms_error_m']:.2f} mm, emulator outside "
-            f"{1000 * outside['steady_rms_error_m']:.2f} mm; load average {os.getloadavg()[0]:.1f}"
+            f"{1000 * outside['steady_rms_error_m']:.2f} mm; " + "; ".join(attempts)
         )
         print(seen)
         assert real["pose_rate_hz"] > 10, seen
