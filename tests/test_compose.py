@@ -570,21 +570,22 @@ def test_the_simavr_variant_tracks_through_the_real_firmware(
         attempts = []
         for attempt in range(3):
             real = live_run(s.connect, tmp_path / f"live{attempt}")
-            kept_up = real["steps"] / (100.0 * real["sim_time_s"])
+            kept_up = real["steps"] / (100.0 * 30.0)  # the run's 30 s (a deadman stop cuts sim_time_s short)
+            steady = real["steady_rms_error_m"]  # None: the run stopped before its steady window
             attempts.append(
-                f"attempt {attempt + 1}: {1000 * real['steady_rms_error_m']:.2f} mm, the MCU's feedback at "
-                f"{100 * kept_up:.0f} % of its 100 Hz, load average {os.getloadavg()[0]:.1f}"
+                f"attempt {attempt + 1}: {'no steady window' if steady is None else f'{1000 * steady:.2f} mm'}, "
+                f"the MCU's feedback at {100 * kept_up:.0f} % of its 100 Hz over 30 s, deadman trips "
+                f"{real['deadman_trips']}, load average {os.getloadavg()[0]:.1f}"
             )
             if kept_up >= 0.95:
                 break
         FIGURES["simavr"] = pick(real)
         FIGURES["simavr_attempts"] = attempts
-        seen = (
-            f"real firmware in containers {1000 * real['steady_rms_error_m']:.2f} mm, emulator outside "
-            f"{1000 * outside['steady_rms_error_m']:.2f} mm; " + "; ".join(attempts)
+        seen = f"emulator outside {1000 * outside['steady_rms_error_m']:.2f} mm; real firmware in containers: " + (
+            "; ".join(attempts)
         )
         print(seen)
-        assert real["pose_rate_hz"] > 10, seen
+        assert real["pose_rate_hz"] > 10 and real["steady_rms_error_m"] is not None, seen
         assert real["steady_rms_error_m"] <= 1.5 * outside["steady_rms_error_m"], seen
     finally:
         s.keep_logs(tmp_path / "logs")
