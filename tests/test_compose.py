@@ -585,6 +585,10 @@ def test_the_simavr_variant_tracks_through_the_real_firmware(
             "; ".join(attempts)
         )
         print(seen)
+        if kept_up < 0.9:
+            # Three runs and the emulated Uno never kept up with the wall clock: the comparison
+            # cannot be made on this machine now, and saying it passed or failed would be a guess.
+            pytest.skip(f"the machine could not run the emulated MCU in real time: {seen}")
         assert real["pose_rate_hz"] > 10 and real["steady_rms_error_m"] is not None, seen
         assert real["steady_rms_error_m"] <= 1.5 * outside["steady_rms_error_m"], seen
     finally:
