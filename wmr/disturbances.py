@@ -139,25 +139,27 @@ class DisturbanceProfile:
 
     def grid(self, t0: float, dt: float, n: int) -> DisturbanceGrid:
         """The profile sampled at t0 + i dt, i = 0 .. n-1, as plain lists for fast stepping."""
-        return DisturbanceGrid(*(row.tolist() for row in self.grid_array(t0, dt, n)))
+        return DisturbanceGrid(*(row.tolist() for row in self._rows(t0, dt, n)))
 
     def grid_array(self, t0: float, dt: float, n: int) -> np.ndarray:
         """:meth:`grid` as one ``(10, n)`` array, rows in :class:`DisturbanceGrid`'s order."""
+        return np.stack(self._rows(t0, dt, n))
+
+    def _rows(self, t0: float, dt: float, n: int) -> list[np.ndarray]:
+        # the live simulator asks for a few steps at a time: no stacking on that path
         ts = t0 + dt * np.arange(n)
-        return np.stack(
-            [
-                self.slip_ratio_right.values(ts),
-                self.slip_ratio_left.values(ts),
-                self.slip_ratio_right.rates(ts),
-                self.slip_ratio_left.rates(ts),
-                self.lateral_slip.values(ts),
-                self.lateral_slip.rates(ts),
-                self.tau_d_right.values(ts),
-                self.tau_d_left.values(ts),
-                self.lateral_slip_ratio.values(ts),
-                self.lateral_slip_ratio.rates(ts),
-            ]
-        )
+        return [
+            self.slip_ratio_right.values(ts),
+            self.slip_ratio_left.values(ts),
+            self.slip_ratio_right.rates(ts),
+            self.slip_ratio_left.rates(ts),
+            self.lateral_slip.values(ts),
+            self.lateral_slip.rates(ts),
+            self.tau_d_right.values(ts),
+            self.tau_d_left.values(ts),
+            self.lateral_slip_ratio.values(ts),
+            self.lateral_slip_ratio.rates(ts),
+        ]
 
     def to_dict(self) -> dict[str, Any]:
         from wmr.params import to_dict
